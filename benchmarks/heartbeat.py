@@ -2,12 +2,13 @@
 
 Two measurements, written to benchmarks/results/heartbeat.{json,md}:
 
-* speed: seconds per beat, steps per beat, Newton iterations per step and tangent refreshes of one beat of the
-  default-resolution BiV with P2 displacements (the paper's discretisation), on 1 and 2 ranks, and the
-  agreement of the beat's metrics between them;
-* periodicity: cycles until the 0D state is periodic (SPEC 7, relative change < 1e-3) on the coarse BiV with P2
-  (the heart of the quick study), with and without the warm start of the circulation from the fitted 0D
-  surrogate.
+* speed and periodicity of the default: the default-resolution BiV with P2 displacements (the paper's
+  discretisation) run from rest until periodic (SPEC 7, relative change < 1e-3) with the default start (PV
+  prefit of the 0D surrogate, then the defect-corrected surrogate after each cycle), on 1 and 2 ranks: seconds per
+  beat, steps per beat, Newton iterations per step, tangent refreshes, cycles to periodicity, and the
+  agreement of the metrics between the rank counts;
+* periodicity methods: cycles to periodicity on the coarse BiV with P2 (the heart of the quick study) with the
+  default start, without the prefit, and with neither.
 
 Both run the stored calibrated healthy heart (``heartpatch/data/calibration/healthy.toml``: stiffness
 multipliers, alpha(t) table, 0D initial pressures) with the resolution and degree overridden.
@@ -47,8 +48,7 @@ def worker(args) -> None:
     h = cfg.heartbeat
     hb = CoupledHeartbeat(heart.mechanics, heart.solver, heart.alpha, build_activation(cfg, circ.params), circ,
                           TimeStepping(h.dt_active, h.dt_passive, h.dt_min))  # fmt: skip
-    r = hb.run(max_cycles=args.max_cycles, tol=1e-3, warm_start_cycles=args.warm_start_cycles,
-               accelerate=args.accelerate)
+    r = hb.run(max_cycles=args.max_cycles, tol=1e-3, prefit=not args.no_prefit, accelerate=not args.no_accelerate)
     traces = heartbeat_traces(hb)
     sl = slice(r.cycle_start_index[-1], len(traces["t"]))
     st = heart.solver.stats
@@ -56,8 +56,9 @@ def worker(args) -> None:
         "ranks": comm.size,
         "resolution": args.resolution,
         "degree": args.degree,
-        "warm_start_cycles": args.warm_start_cycles,
-        "accelerate": args.accelerate,
+        "prefit": not args.no_prefit,
+        "accelerate": not args.no_accelerate,
+        "prefit_seconds": (r.prefit or {}).get("seconds", 0.0),
         "dofs": heart.mechanics.V.dofmap.index_map.size_global * heart.mechanics.V.dofmap.index_map_bs,
         "build_seconds": t_build,
         "seconds_per_cycle": r.cycle_seconds,
@@ -79,9 +80,9 @@ def worker(args) -> None:
 
 #: the ways to a periodic state compared (the first is the default of heartpatch run)
 PERIODICITY_RUNS = [
-    ("warm start after cycles 1-2, then Anderson(1)", ["--warm-start-cycles", "2", "--accelerate"]),
-    ("warm start after cycles 1-3", ["--warm-start-cycles", "3"]),
-    ("none", ["--warm-start-cycles", "0"]),
+    ("PV prefit + defect-corrected surrogate (default)", []),
+    ("defect-corrected surrogate, no prefit", ["--no-prefit"]),
+    ("none", ["--no-prefit", "--no-accelerate"]),
 ]
 
 
@@ -91,9 +92,9 @@ def main() -> None:
     ap.add_argument("--json")
     ap.add_argument("--resolution", default="default")
     ap.add_argument("--degree", type=int, default=2)
-    ap.add_argument("--max-cycles", type=int, default=1)
-    ap.add_argument("--accelerate", action="store_true", help="Anderson(1) on the cycle map after the warm starts")
-    ap.add_argument("--warm-start-cycles", type=int, default=2, help="0: no warm start")
+    ap.add_argument("--max-cycles", type=int, default=6, help="worker: at most this many cycles (stops when periodic)")
+    ap.add_argument("--no-prefit", action="store_true", help="worker: start the first beat from rest")
+    ap.add_argument("--no-accelerate", action="store_true", help="worker: no corrected-surrogate step between cycles")
     ap.add_argument("--ranks", default="1,2")
     ap.add_argument("--periodicity-cycles", type=int, default=7)
     ap.add_argument("--skip-speed", action="store_true")
@@ -106,7 +107,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         if not args.skip_speed:
             for n in ranks:
-                extra = ["--resolution", args.resolution, "--degree", "2", "--max-cycles", "1"]
+                extra = ["--resolution", args.resolution, "--degree", "2", "--max-cycles", str(args.max_cycles)]
                 speed.append(_common.run_worker(__file__, n, extra, Path(tmp) / f"speed{n}.json"))
         if not args.skip_periodicity:
             for i, (label, flags) in enumerate(PERIODICITY_RUNS):
@@ -118,29 +119,37 @@ def main() -> None:
     if speed:
         ref = speed[0]["metrics_last_cycle"]["LV"]
         lines += [
-            f"## One beat, {args.resolution} BiV, P2, quasi-static\n",
-            "| ranks | dofs | s per beat | steps | Newton its/step | K refreshes | residual s | Jacobian s | factor+solve s | LV SV mL | LV EF | LV peak mmHg | SV rel. diff vs 1 rank |",
-            "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+            f"## {args.resolution} BiV, P2, quasi-static, from rest until periodic (default start)\n",
+            "| ranks | dofs | prefit s | s per beat (mean) | cycles to periodic | periodicity error per cycle | steps/beat | "
+            "Newton its/step | K refreshes | residual s | Jacobian s | factor+solve s | LV SV mL | LV EF | LV peak mmHg | "
+            "SV rel. diff vs 1 rank |",
+            "|" + "---|" * 16,
         ]
         for r in speed:
             m = r["metrics_last_cycle"]["LV"]
+            errs = ", ".join(f"{e:.1e}" for e in r["periodicity_errors"])
+            secs = sum(r["seconds_per_cycle"]) / len(r["seconds_per_cycle"])
             lines.append(
-                f"| {r['ranks']} | {r['dofs']} | {r['seconds_per_cycle'][0]:.1f} | {r['steps_first_cycle']} | "
+                f"| {r['ranks']} | {r['dofs']} | {r['prefit_seconds']:.1f} | {secs:.1f} | "
+                f"{r['cycles'] if r['periodic'] else 'not in ' + str(r['cycles'])} | {errs} | {r['steps_first_cycle']} | "
                 f"{r['newton_iterations_per_step']:.2f} | {r['tangent_refreshes']} | {r['t_residual_seconds']:.1f} | "
                 f"{r['t_jacobian_seconds']:.1f} | {r['t_factor_solve_seconds']:.1f} | {m['sv_ml']:.3f} | {m['ef']:.4f} | "
                 f"{m['p_peak_mmhg']:.2f} | {abs(m['sv_ml'] - ref['sv_ml']) / ref['sv_ml']:.1e} |"
             )
+        lines.append("\nNewton iterations and tangent refreshes are totals over all cycles run; residual/Jacobian/"
+                     "factor+solve seconds too (prefit included).")
     if periodicity:
         lines += [
             "\n## Cycles to periodicity (calibrated coarse BiV, P2, tol 1e-3)\n",
-            "| method | cycles run | periodic | periodicity error per cycle | s per cycle | LV SV mL (last cycle) |",
-            "|---|---|---|---|---|---|",
+            "| method | cycles run | periodic | periodicity error per cycle | prefit s | s per cycle | LV SV mL (last cycle) |",
+            "|---|---|---|---|---|---|---|",
         ]
         for r in periodicity:
             errs = ", ".join(f"{e:.1e}" for e in r["periodicity_errors"])
             secs = sum(r["seconds_per_cycle"]) / len(r["seconds_per_cycle"])
             sv = r["metrics_last_cycle"]["LV"]["sv_ml"]
-            lines.append(f"| {r['method']} | {r['cycles']} | {r['periodic']} | {errs} | {secs:.1f} | {sv:.3f} |")
+            lines.append(f"| {r['method']} | {r['cycles']} | {r['periodic']} | {errs} | {r['prefit_seconds']:.1f} | "
+                         f"{secs:.1f} | {sv:.3f} |")
     _common.write("heartbeat", data, "\n".join(lines) + "\n")
 
 

@@ -9,7 +9,7 @@ from heartpatch.circulation import V_V_L, V_V_R
 from heartpatch.config import CaseConfig
 from heartpatch.errors import ConfigError, SolverError
 from heartpatch.heart import build_heart
-from heartpatch.heartbeat import CoupledHeartbeat, TimeStepping
+from heartpatch.heartbeat import CoupledHeartbeat, TimeStepping, corrected_fixed_point
 from heartpatch.mechanics import GeneralizedAlpha
 from heartpatch.study_runs import build_activation, build_circulation, cycle_metrics, heartbeat_traces
 from heartpatch.units import KPA_TO_MMHG
@@ -160,36 +160,72 @@ def test_fit_elastance_recovers_a_known_ventricle():
     assert fit == pytest.approx((E_min, E_max, V_u), rel=1e-6)
 
 
-def test_warm_start_conserves_blood_volume_and_keeps_the_3d_volumes(one_beat):
-    _, hb, _, _ = one_beat
-    x0 = hb.x.copy()
-    info = hb.warm_start_circulation()
-    assert hb.circ.total_blood_volume(hb.x) == pytest.approx(hb.circ.total_blood_volume(x0), rel=1e-12)
-    assert hb.x[V_V_L] == x0[V_V_L] and hb.x[V_V_R] == x0[V_V_R]
-    assert info["surrogate_cycles"] >= 1
-    assert not np.allclose(hb.x, x0)
-    hb.x = x0
+def test_corrected_fixed_point_is_exact_for_a_constant_defect():
+    """If the expensive cycle map differs from the surrogate by a constant, one corrected step is its fixed point."""
+    rng = np.random.default_rng(3)
+    n = 6
+    A = 0.5 * np.linalg.qr(rng.normal(size=(n, n)))[0]  # contractive surrogate
+    b = rng.normal(size=n) + 5.0
+    c = 0.3 * rng.normal(size=n)
+
+    def S(y):
+        return A @ y + b
+
+    def F(y):
+        return S(y) + c
+
+    y_star = np.linalg.solve(np.eye(n) - A, b + c)
+    y_k = y_star + rng.normal(size=n)
+    y, cycles, err = corrected_fixed_point(S, y_k, F(y_k), tol=1e-13, max_cycles=500)
+    np.testing.assert_allclose(y, y_star, rtol=1e-10)
+    assert err < 1e-13 and cycles > 1
 
 
-def test_anderson_step_finds_the_fixed_point_of_a_linear_cycle_map(one_beat):
-    """On a cycle map F(y) = y* + rho (y - y*) along one direction, one Anderson(1) step from two cycles lands on
-    y*; total blood volume and the 3D ventricular volumes are kept."""
-    _, hb, _, _ = one_beat
-    x_star = hb.x.copy()
-    rng = np.random.default_rng(1)
-    e = rng.normal(size=x_star.size) * 1e-2 * np.maximum(np.abs(x_star), 1.0)
-    e[V_V_L] = e[V_V_R] = 0.0
-    e = hb._conserve_blood_volume(x_star + e, x_star) - x_star  # a direction that moves no blood in or out
-    rho = 0.4
+def test_corrected_fixed_point_secants_capture_a_linear_defect():
+    """A defect that grows linearly along the direction an earlier cycle explored is learnt by the secant: with
+    it the corrected step lands on the fixed point of the expensive map, without it it does not."""
+    rng = np.random.default_rng(4)
+    n = 6
+    A = 0.4 * np.linalg.qr(rng.normal(size=(n, n)))[0]
+    b = rng.normal(size=n) + 5.0
+    c = 0.2 * rng.normal(size=n)
+    m = 2.0 * rng.normal(size=n)
+    y_k = rng.normal(size=n) + 3.0
+    y_a = y_k + rng.normal(size=n)
 
-    def cycle(y):
-        return x_star + rho * (y - x_star)
+    def S(y):
+        return A @ y + b
 
-    y_prev = x_star + e
-    y_k = x_star + 0.3 * e  # e.g. a warm start moved the state between the two cycles
-    hb._cycle_start_state, hb.x = y_k, cycle(y_k)
-    info = hb.accelerate_circulation(y_prev, cycle(y_prev))
-    assert info["theta"] == pytest.approx(-0.3 / 0.7, rel=1e-8)  # the residual d + theta (d_prev - d) vanishes
-    np.testing.assert_allclose(hb.x, x_star, rtol=1e-9, atol=1e-9 * np.max(np.abs(x_star)))
-    assert hb.circ.total_blood_volume(hb.x) == pytest.approx(hb.circ.total_blood_volume(x_star), rel=1e-12)
-    hb.x = x_star
+    z_k = S(y_k) + c  # the linear part of the defect vanishes at y_k
+    s = np.maximum(np.abs(z_k), 1e-3 * np.max(np.abs(z_k)))  # the method's scaling
+    delta = (y_a - y_k) / s
+
+    def F(y):  # defect c + M (y - y_k), M of rank one along the explored direction (in scaled components)
+        return S(y) + c + s * m * (delta @ ((y - y_k) / s))
+
+    M = s[:, None] * np.outer(m, delta / s)
+    y_star = np.linalg.solve(np.eye(n) - A - M, b + c - M @ y_k)
+    assert np.allclose(F(y_star), y_star)
+    y1, *_ = corrected_fixed_point(S, y_k, z_k, history=[(y_a, F(y_a))], tol=1e-13, max_cycles=2000)
+    y0, *_ = corrected_fixed_point(S, y_k, z_k, tol=1e-13, max_cycles=2000)
+    np.testing.assert_allclose(y1, y_star, rtol=1e-9)
+    assert np.max(np.abs(y0 - y_star) / np.abs(y_star)) > 1e-3
+
+
+def test_prefit_keeps_blood_volume_and_starts_near_the_periodic_state(one_beat, tmp_path):
+    """The PV prefit moves blood between compartments only, leaves the 3D cavities at the 0D ventricular volumes,
+    and its first beat is much closer to periodic than a beat from rest (SPEC 7 error)."""
+    _, hb_prefit, _, cache = one_beat
+    info = hb_prefit.result.prefit
+    assert info["method"] == "PV prefit" and "failed" not in info
+    for E_min, E_max, V_u in info["elastance_fits"].values():
+        assert 0 < E_min < E_max and V_u > 0
+    _, hb = make_heartbeat(cache=cache)
+    total0 = hb.circ.total_blood_volume(hb.x)
+    hb.prefit_circulation()
+    assert hb.circ.total_blood_volume(hb.x) == pytest.approx(total0, rel=1e-12)
+    V = hb.mech.cavity_volumes()
+    assert (V["LV"], V["RV"]) == pytest.approx((hb.x[V_V_L], hb.x[V_V_R]), rel=1e-8)
+    _, rest = make_heartbeat(cache=cache)
+    rest.run(max_cycles=1, prefit=False)
+    assert hb_prefit.result.periodicity_errors[0] < 0.25 * rest.result.periodicity_errors[0]

@@ -461,7 +461,7 @@ def test_a_variant_starts_from_the_final_state_of_its_start(tmp_path):
     assert f["t_s"][0] == 0.0
     for col in ("V_LV_mL", "V_RV_mL", "p_LV_mmHg", "p_ar_sys_mmHg", "blood_volume_mL"):
         assert f[col][0] == pytest.approx(h[col][-1], rel=1e-9), col
-    assert f["V_LV_mL"][0] > h["V_LV_mL"][0] + 10.0  # not the unloaded heart
+    assert not np.allclose(h["V_LV_mL"][-1], h["V_LV_mL"][0])  # (the healthy run moved: a real state handed on)
     assert finished_record(out, "fibrotic")["hash"] == s.variants["fibrotic"].hash
 
 

@@ -166,10 +166,16 @@ class HeartbeatConfig(Section):
     max_cycles: int = Field(6, ge=1, le=100)
     min_cycles: int = Field(1, ge=1, le=100)
     periodicity_tol: float = Field(1e-3, gt=0, lt=1)
-    warm_start_cycles: int = Field(
-        2, ge=0, le=100, description="cycles after which the 0D state is moved to a fitted surrogate's periodic state"
+    prefit: bool = Field(
+        True,
+        description="quasi-static runs from rest: fit the 0D surrogate to quasi-static PV tests of the 3D heart and "
+        "start the first beat from its periodic state",
     )
-    accelerate: bool = Field(True, description="Anderson(1) extrapolation of the 0D cycle map after the warm starts")
+    accelerate: bool = Field(
+        True,
+        description="after each cycle that is not periodic, start the next from the fixed point of the "
+        "defect-corrected 0D surrogate (quasi-Newton on the cycle map)",
+    )
     output_times: list[float] = Field(
         default_factory=lambda: [0.0, 0.2, 0.3, 0.4, 0.6],
         description="fractions of the period T at which 3D fields of the last cycle are written",

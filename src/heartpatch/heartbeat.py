@@ -53,6 +53,37 @@ def fit_elastance(t, p, V, y) -> tuple[float, float, float]:
     return tuple(float(v) for v in sol.x)
 
 
+def corrected_fixed_point(S, y_k, z_k, history=(), change=None, tol: float = 1e-5, max_cycles: int = 150):
+    """Fixed point of the defect-corrected surrogate cycle map ``y -> S(y) + d_k + B (y - y_k)``.
+
+    ``d_k = z_k - S(y_k)`` is the defect of the surrogate ``S`` at the last cycle (``z_k = F(y_k)``, the
+    expensive map); ``B`` is the least-squares multi-secant fit, in components scaled by ``|z_k|``, of the
+    defect changes ``(z_j - S(y_j)) - d_k`` over ``y_j - y_k`` for the earlier cycles ``history`` (pairs
+    ``(y_j, z_j)``; none: ``B = 0``). Solved by fixed-point iteration from ``z_k`` until ``change(y_new, y)``
+    (default: max relative change) is below ``tol``, at most ``max_cycles`` surrogate cycles.
+
+    Returns ``(y, surrogate_cycles, last_change)``.
+    """
+    y_k, z_k = np.asarray(y_k, dtype=float), np.asarray(z_k, dtype=float)
+    scale = np.maximum(np.abs(z_k), 1e-3 * np.max(np.abs(z_k)))
+    if change is None:
+        def change(a, b):
+            return float(np.max(np.abs(a - b) / scale))
+    d_k = z_k - S(y_k)
+    B = None
+    if len(history):
+        dY = np.column_stack([(np.asarray(y_j) - y_k) / scale for y_j, _ in history])
+        dD = np.column_stack([(np.asarray(z_j) - S(y_j) - d_k) / scale for y_j, z_j in history])
+        B = dD @ np.linalg.pinv(dY, rcond=1e-10)
+    y, err, n = z_k.copy(), np.inf, 0
+    while err > tol and n < max_cycles:
+        d = d_k if B is None else d_k + scale * (B @ ((y - y_k) / scale))
+        y_new = S(y) + d
+        err = change(y_new, y)
+        y, n = y_new, n + 1
+    return y, n, float(err)
+
+
 @dataclass
 class TimeStepping:
     """Step sizes (s) of the coupled heartbeat.
@@ -96,7 +127,7 @@ class HeartbeatResult:
     periodicity_errors: list[float] = field(default_factory=list)
     cycle_seconds: list[float] = field(default_factory=list)
     step_cuts: int = 0
-    warm_start: dict | None = None
+    prefit: dict | None = None
     acceleration: dict | None = None
 
     def record(self, t, p, V, alpha, x, its):
@@ -154,6 +185,7 @@ class CoupledHeartbeat:
         V0 = mechanics.cavity_volumes()
         self.x = circulation.initial_state(V_v=(V0["LV"], V0["RV"]))
         self.first_step = True
+        self.at_rest = True  # False once a checkpoint was loaded
         self._previous = None  # (u, p, dt) of the step before the current state, for the predictor
         self.stops: list[float] = []  # times within the cycle (s) that steps must land on (field output)
         self.result = HeartbeatResult()
@@ -305,6 +337,7 @@ class CoupledHeartbeat:
         # a checkpoint is taken at a cycle end: time restarts from 0 (the 0D state carries the history)
         self.t = 0.0
         self.first_step = bool(state.get("first_step", False))
+        self.at_rest = False
         self._previous = None
         self.solver.invalidate_jacobian()
         if resume:
@@ -370,6 +403,7 @@ class CoupledHeartbeat:
             if progress is not None:
                 progress(self.t, self.phase(self.t))
         self.t = t_end
+        self._cycle_end_state = self.x.copy()
         r.cycle_seconds.append(time.perf_counter() - t_start)
         if len(r.cycle_start_index) >= 1:
             i0 = r.cycle_start_index[-1]
@@ -379,14 +413,18 @@ class CoupledHeartbeat:
             err = self.circ.periodicity_error(self.x, prev, self.t, p_now, p_prev)
             r.periodicity_errors.append(err)
 
-    def surrogate(self) -> SysPulModel:
-        """A 0D-only model of this circulation whose ventricles are elastances fitted to the last 3D cycle."""
+    def surrogate(self, fits: dict | None = None) -> SysPulModel:
+        """A 0D-only model of this circulation whose ventricles are elastances fitted to the last 3D cycle.
+
+        ``fits``: ``{"LV": (E_min, E_max, V_u), "RV": ...}`` to use instead (e.g. from :meth:`prefit_circulation`).
+        """
         r = self.result
         P = self.circ.params
-        i0 = r.cycle_start_index[-1]
-        t = np.asarray(r.t[i0:]) - r.t[i0]
-        y = y_v(t, P.t_ed, P.t_es, P.T)
-        fits = {c: fit_elastance(t, r.p[c][i0:], r.V3d[c][i0:], y) for c in ("LV", "RV")}
+        if fits is None:
+            i0 = r.cycle_start_index[-1]
+            t = np.asarray(r.t[i0:]) - r.t[i0]
+            y = y_v(t, P.t_ed, P.t_es, P.T)
+            fits = {c: fit_elastance(t, r.p[c][i0:], r.V3d[c][i0:], y) for c in ("LV", "RV")}
         params = dataclasses.replace(
             P,
             E_v_min_l=fits["LV"][0], E_v_max_l=fits["LV"][1], V_v_l_u=fits["LV"][2],
@@ -403,42 +441,147 @@ class CoupledHeartbeat:
         x[P_VEN_SYS] -= dB / self.circ.params.C_ven_sys
         return x
 
-    def warm_start_circulation(self, tol: float = 1e-4, max_cycles: int = 80) -> dict:
-        """Move the circulation to the periodic state of a 0D surrogate of this 3D heart.
+    def prefit_circulation(self, ed_pressures_mmHg=(12.0, 5.0), steps: int = 4) -> dict:
+        """Start the first beat near its periodic state: fit the 0D surrogate to quasi-static 3D PV tests.
 
-        The surrogate (:meth:`surrogate`) is run to a periodic state (milliseconds per cycle) and its
-        compartments replace the current 0D state; the 3D volumes are kept and the volume difference is put
-        into the systemic veins, so the total blood volume is unchanged.
+        On the heart at rest (quasi-static only): (1) passive inflation to the end-diastolic pressures
+        ``ed_pressures_mmHg`` (LV, RV) at the activation of t = 0, each load step a point of the EDPVR;
+        (2) at the volumes reached, an isovolumic contraction to the peak of each ventricle's activation table
+        (the pressures are the multipliers of the fixed volumes), and (3) at peak activation an isovolumic
+        deflation by 30 % of the filled volume, two points of the end-systolic PVR. A time-varying elastance
+        per ventricle is fitted to them: E_min and V_u by a line through the loaded EDPVR points (the stiffness
+        that filling sees), then E_max by least squares through the two peak points with that V_u. The
+        surrogate (:meth:`surrogate`) is run to its periodic state from the current 0D state (the same
+        total blood volume) and the 3D heart, back at its passive state, is brought to the surrogate's
+        ventricular volumes at t = 0 (:meth:`move_ventricles`). Costs about a tenth of a beat; the later
+        corrections (:meth:`correct_circulation`) remove what the fit misses.
+        """
+        if self.mech.dynamics is not None:
+            raise ConfigError("the PV prefit of the circulation needs the quasi-static heartbeat")
+        from heartpatch.inflation import _ramp, inflate, inflate_to_volume
+        from heartpatch.units import MMHG_TO_KPA
+
+        t_start = time.perf_counter()
+        chambers = ("LV", "RV")
+        a0 = {c: self.activation(self.t, c) for c in chambers}
+        a_peak = {c: float(np.max(self.activation.alpha[c])) for c in chambers}
+        for c in chambers:
+            self.alpha[c].value = a0[c]
+        u_rest, p_rest = self.mech.u.x.array.copy(), self.mech.pressures()
+        points = {c: ([], [], []) for c in chambers}  # (p, V, y)
+
+        def add(res, y, last=None):
+            arr = res.as_arrays()
+            sl = slice(None if last is None else -last, None)
+            for c in chambers:
+                points[c][0].extend(arr[f"p_{c}"][sl])
+                points[c][1].extend(arr[f"V_{c}"][sl])
+                points[c][2].extend([y] * len(arr[f"p_{c}"][sl]))
+
+        try:
+            add(inflate(self.mech, self.solver, {c: p * MMHG_TO_KPA for c, p in zip(chambers, ed_pressures_mmHg)},
+                        steps=steps), 0.0)  # fmt: skip
+            u_ed, p_ed, V_ed = self.mech.u.x.array.copy(), self.mech.pressures(), self.mech.cavity_volumes()
+            W = np.array([V_ed[c] for c in chambers])
+            zero = np.zeros((2, 2))
+
+            def apply(lam):
+                for c in chambers:
+                    self.alpha[c].value = a0[c] + lam * (a_peak[c] - a0[c])
+
+            res = _ramp(self.mech, self.solver, apply, lambda: self.solver.solve(list(chambers), lambda p: (W, zero)),
+                        steps, 6, None)  # fmt: skip
+            add(res, 1.0, last=1)
+            V_rest = {c: points[c][1][0] for c in chambers}
+            deflated = {c: V_ed[c] - 0.3 * (V_ed[c] - V_rest[c]) for c in chambers}
+            add(inflate_to_volume(self.mech, self.solver, deflated, steps=2), 1.0, last=1)
+        finally:
+            for c in chambers:
+                self.alpha[c].value = a0[c]
+            self.mech.u.x.array[:] = u_rest
+            self.mech.u.x.scatter_forward()
+            self.mech.set_pressures(p_rest)
+            self.solver.invalidate_jacobian()
+            self._previous = None
+        fits = {}
+        for c in chambers:
+            p, V, y = (np.asarray(a, dtype=float) for a in points[c])
+            filling = (y == 0.0) & (p > 0.0)  # the loaded EDPVR points: the slope the filling sees
+            E_min, c0 = np.polyfit(V[filling], p[filling], 1)
+            E_min = max(float(E_min), 1e-10)
+            V_u = float(np.clip(-c0 / E_min, 0.0, V[filling].min()))
+            active = y == 1.0
+            E_max = float(np.sum(p[active] * (V[active] - V_u)) / np.sum((V[active] - V_u) ** 2))
+            fits[c] = (E_min, max(E_max, E_min), V_u)
+        surrogate = self.surrogate(fits)
+        res = integrate(surrogate, self.x, t0=0.0, dt=1e-3, until_periodic=True, tol=1e-5, max_cycles=100)
+        y = np.array(res.cycle_end_states[-1], dtype=float)
+        self.mech.u.x.array[:] = u_ed
+        self.mech.u.x.scatter_forward()
+        self.mech.set_pressures(p_ed)
+        self.move_ventricles({"LV": float(y[V_V_L]), "RV": float(y[V_V_R])}, steps=steps)
+        V = self.mech.cavity_volumes()
+        x = y.copy()
+        x[V_V_L], x[V_V_R] = V["LV"], V["RV"]
+        self.x = self._conserve_blood_volume(x, y)
+        self.first_step = True
+        return {"method": "PV prefit", "elastance_fits": fits, "surrogate_cycles": res.n_cycles,
+                "seconds": time.perf_counter() - t_start}  # fmt: skip
+
+    def correct_circulation(
+        self, history=(), move_ventricles: bool = True, tol: float = 1e-5, max_cycles: int = 150, dt: float = 1e-3
+    ) -> dict:
+        """Start the next cycle from the fixed point of the defect-corrected surrogate (output space mapping).
+
+        With ``y_k`` the 0D state the last cycle started from, ``F(y_k)`` the state the 3D model ended it in and
+        ``S`` the one-cycle map of the 0D surrogate fitted to that cycle (:meth:`surrogate`), the next cycle
+        starts from the fixed point of ``y -> S(y) + d_k + B (y - y_k)``, ``d_k = F(y_k) - S(y_k)``, with ``B``
+        the multi-secant fit of the defects of the earlier cycles ``history`` (:func:`corrected_fixed_point`).
+        At the periodic state of the 3D model the corrected surrogate is exact, so this is a quasi-Newton
+        method on ``F(y) = y`` with the surrogate's Jacobian, improved by the secants: the closed loop's slow
+        modes (the same 0D circulation in both) are handled by the cheap model, only the misfit of the fitted
+        ventricles is left to the 3D cycles.
+
+        With ``move_ventricles`` (quasi-static only) the 3D cavities are brought to the fixed point's
+        ventricular volumes (:meth:`move_ventricles`); otherwise, or if that fails, they keep their volumes and
+        the difference goes to the systemic veins. Total blood volume is kept either way.
         """
         surrogate = self.surrogate()
-        res = integrate(surrogate, self.x, t0=0.0, dt=1e-3, until_periodic=True, tol=tol, max_cycles=max_cycles)
-        x = np.array(res.cycle_end_states[-1], dtype=float)
-        x[V_V_L], x[V_V_R] = self.x[V_V_L], self.x[V_V_R]
-        self.x = self._conserve_blood_volume(x, self.x)
-        return {"method": "surrogate periodic state", "elastance_fits": surrogate.fits,
-                "surrogate_cycles": res.n_cycles}  # fmt: skip
+        y_k, z_k = self._cycle_start_state, self._cycle_end_state
 
-    def accelerate_circulation(self, y_prev: np.ndarray, z_prev: np.ndarray, theta_max: float = 3.0) -> dict | None:
-        """Anderson(1) step on the cycle map of the 0D state: extrapolate along the slow mode.
+        def S(y):
+            return integrate(surrogate, y, t0=0.0, dt=dt, n_cycles=1).cycle_end_states[-1]
 
-        With ``y`` the 0D state a cycle starts from and ``z = F(y)`` the state it ends in, the residuals
-        ``d = z - y`` of the last two cycles give the mixing weight ``theta`` that minimises
-        ``|d_k + theta (d_{k-1} - d_k)|`` (components scaled by their size); the next cycle starts from
-        ``z_k + theta (z_{k-1} - z_k)``. Weights sum to one, so the total blood volume is kept; the ventricular
-        volumes stay the 3D ones (the difference goes to the systemic veins). ``theta`` is clamped to
-        ``[-theta_max, 0]`` (0: no change).
-        """
-        y_k, z_k = self._cycle_start_state, self.x
-        scale = np.maximum(np.abs(z_k), 1e-3 * np.max(np.abs(z_k)))
-        d_k, d_p = (z_k - y_k) / scale, (z_prev - y_prev) / scale
-        dd = d_p - d_k
-        if float(dd @ dd) == 0.0:
-            return None
-        theta = float(np.clip(-(d_k @ dd) / (dd @ dd), -theta_max, 0.0))
-        x = z_k + theta * (z_prev - z_k)
-        x[V_V_L], x[V_V_R] = z_k[V_V_L], z_k[V_V_R]
+        def change(a, b):
+            return surrogate.periodicity_error(a, b, self.T)
+
+        y, n, err = corrected_fixed_point(S, y_k, z_k, history, change, tol=tol, max_cycles=max_cycles)
+        x = y.copy()
+        moved = move_ventricles and self.mech.dynamics is None
+        if moved:
+            moved = self.move_ventricles({"LV": float(y[V_V_L]), "RV": float(y[V_V_R])})
+        V = self.mech.cavity_volumes()
+        x[V_V_L], x[V_V_R] = V["LV"], V["RV"]
         self.x = self._conserve_blood_volume(x, z_k)
-        return {"method": "Anderson(1) on the cycle map", "theta": theta}
+        return {"method": "defect-corrected surrogate", "elastance_fits": surrogate.fits, "surrogate_cycles": n,
+                "surrogate_error": float(err), "secants": len(history), "ventricles_moved": moved,
+                "dV": [float(y[V_V_L] - z_k[V_V_L]), float(y[V_V_R] - z_k[V_V_R])]}  # fmt: skip
+
+    def move_ventricles(self, volumes: dict[str, float], steps: int = 2) -> bool:
+        """Bring the 3D cavities to ``volumes`` (mm^3) at the current time (quasi-static, pressures as multipliers).
+
+        Returns False (and leaves the state as it was) if the solve fails.
+        """
+        from heartpatch.inflation import inflate_to_volume
+
+        saved = self._save()
+        try:
+            inflate_to_volume(self.mech, self.solver, volumes, steps=steps)
+        except SolverError:
+            self._restore(saved)
+            return False
+        self._previous = None
+        return True
 
     def run(
         self,
@@ -447,36 +590,44 @@ class CoupledHeartbeat:
         min_cycles: int = 1,
         progress: Callable[[int, float, str], None] | None = None,
         on_cycle: Callable[[int], None] | None = None,
-        warm_start_cycles: int = 2,
+        prefit: bool = True,
         accelerate: bool = True,
     ) -> HeartbeatResult:
         """Run cycles until the 0D state is periodic to ``tol`` (SPEC 7) or ``max_cycles`` cycles.
 
-        The circulation is moved to the periodic state of a 0D surrogate of this heart after each of the first
-        ``warm_start_cycles`` cycles (0: never) (:meth:`warm_start_circulation`, the surrogate
-        improving as the 3D beat settles). This removes the slow redistribution of blood between the
-        compartments (the systemic venous R C time is ~6 s, i.e. ~6 beats per e-fold) that otherwise takes
-        tens of beats. With ``accelerate``, each later cycle that is not yet periodic is followed by an Anderson(1)
-        step on the cycle map of the 0D state (:meth:`accelerate_circulation`), which removes the slowest
-        remaining mode (calibrated coarse heart: periodic to 1e-3 after 5 beats instead of 6, and 2.3e-4 where
-        the plain run has 1.0e-3; benchmarks/heartbeat.py).
+        The closed loop on its own relaxes slowly (blood moving between the compartments: the systemic venous
+        R C time is ~6 s, i.e. ~6 beats per e-fold), so two things start each beat closer to the periodic state:
+
+        - ``prefit`` (quasi-static runs from rest): :meth:`prefit_circulation` fits the 0D surrogate to
+          quasi-static PV tests of the 3D heart and starts the first beat from the surrogate's periodic state;
+        - ``accelerate``: after each cycle that is not periodic, :meth:`correct_circulation` starts the next one
+          from the fixed point of the defect-corrected surrogate, with secants from the earlier cycles of this
+          run (except a first cycle from rest, far from the periodic state and not in the linear range).
+
+        Calibrated coarse heart (benchmarks/heartbeat.py): periodic to 1e-3 in 4 beats with both, against more
+        than 7 with neither.
         """
         done = len(self.result.cycle_start_index)
         if done >= min_cycles and self.result.periodicity_errors and self.result.periodicity_errors[-1] < tol:
             return self.result  # a resumed run that had already reached its periodic state
-        previous = None  # (start, end) 0D states of the previous cycle, for the acceleration
+        from_rest = done == 0 and self.at_rest
+        if from_rest and prefit and self.mech.dynamics is None:
+            try:
+                self.result.prefit = self.prefit_circulation()
+                from_rest = False
+            except SolverError as exc:  # the heart is back at rest: start from there
+                self.result.prefit = {"method": "PV prefit", "failed": str(exc)}
+        history = []  # (start, end) 0D states of the cycles run here, for the secants
         for k in range(done, max_cycles):
             cb = None if progress is None else (lambda t, ph, k=k: progress(k, t, ph))
             self.run_cycle(cb)
-            y_k, z_k = self._cycle_start_state, self.x.copy()
             periodic = k + 1 >= min_cycles and self.result.periodicity_errors[-1] < tol
-            if not periodic and k < warm_start_cycles and k + 1 < max_cycles:
-                self.result.warm_start = self.warm_start_circulation()
-            elif not periodic and accelerate and previous is not None and k + 1 < max_cycles:
-                self.result.acceleration = self.accelerate_circulation(*previous)
-            previous = (y_k, z_k)
+            if not periodic and accelerate and k + 1 < max_cycles:
+                self.result.acceleration = self.correct_circulation(history=history, move_ventricles=True)
+            if not (from_rest and k == 0):
+                history.append((self._cycle_start_state, self._cycle_end_state))
             if on_cycle is not None:
-                on_cycle(k)  # e.g. a checkpoint: taken after the warm start, so a resumed run continues alike
+                on_cycle(k)  # e.g. a checkpoint: taken after the correction, so a resumed run continues alike
             if periodic:
                 break
         return self.result

@@ -422,7 +422,7 @@ def run_case(cfg: CaseConfig, out: str | Path, comm=MPI.COMM_WORLD, restart: str
 
         try:
             hb.run(max_cycles=hbc.max_cycles, tol=hbc.periodicity_tol, min_cycles=hbc.min_cycles, progress=prog,
-                   on_cycle=on_cycle, warm_start_cycles=hbc.warm_start_cycles, accelerate=hbc.accelerate)  # fmt: skip
+                   on_cycle=on_cycle, prefit=hbc.prefit, accelerate=hbc.accelerate)  # fmt: skip
         except SolverError as exc:
             for ws in writers.values():
                 for w in ws:
