@@ -13,6 +13,19 @@ from pathlib import Path
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
+def commit() -> str:
+    """The git commit of the code measured (``+dirty`` if the work tree differs), or "unknown"."""
+    root = Path(__file__).resolve().parent.parent
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True,
+                              check=True).stdout.strip()  # fmt: skip
+        dirty = subprocess.run(["git", "status", "--porcelain", "--", "src"], cwd=root, capture_output=True,
+                               text=True).stdout.strip()  # fmt: skip
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return head + ("+dirty" if dirty else "")
+
+
 def machine() -> dict:
     load = os.getloadavg() if hasattr(os, "getloadavg") else (None, None, None)
     return {
@@ -35,6 +48,8 @@ def run_worker(script: str, ranks: int, args: list[str], out: Path) -> dict:
     subprocess.run(cmd, check=True, env=env)
     data = json.loads(out.read_text())
     data["wall_seconds_total"] = time.perf_counter() - t0
+    data["commit"] = commit()
+    data["date"] = time.strftime("%Y-%m-%d %H:%M:%S")
     return data
 
 

@@ -99,11 +99,14 @@ def main() -> None:
     ap.add_argument("--periodicity-cycles", type=int, default=7)
     ap.add_argument("--skip-speed", action="store_true")
     ap.add_argument("--skip-periodicity", action="store_true")
+    ap.add_argument("--include", action="append", default=[], metavar="JSON",
+                    help="a speed worker's JSON measured earlier (same commit), listed with these runs")
     args = ap.parse_args()
     if args.worker:
         return worker(args)
     ranks = [int(r) for r in args.ranks.split(",")]
-    speed, periodicity = [], []
+    speed = [json.loads(Path(f).read_text()) for f in args.include]
+    periodicity = []
     with tempfile.TemporaryDirectory() as tmp:
         if not args.skip_speed:
             for n in ranks:
@@ -114,8 +117,11 @@ def main() -> None:
                 extra = ["--resolution", "coarse", "--degree", "2", "--max-cycles", str(args.periodicity_cycles), *flags]
                 r = _common.run_worker(__file__, 1, extra, Path(tmp) / f"per{i}.json")
                 periodicity.append({**r, "method": label})
+    speed.sort(key=lambda r: r["ranks"])
     data = {"benchmark": "coupled heartbeat", "machine": _common.machine(), "speed": speed, "periodicity": periodicity}
-    lines = [f"# Coupled heartbeat benchmark\n\nmachine: {data['machine']}\n"]
+    lines = [f"# Coupled heartbeat benchmark\n\nmachine: {data['machine']}\n",
+             "runs (commit, date): " + "; ".join(f"{r.get('ranks')} rank(s) {r.get('commit', '?')} {r.get('date', '?')}"
+                                                 for r in speed + periodicity) + "\n"]  # fmt: skip
     if speed:
         ref = speed[0]["metrics_last_cycle"]["LV"]
         lines += [
