@@ -20,6 +20,7 @@ import ufl
 from mpi4py import MPI
 from scipy.integrate import quad
 
+from _meshes import BOX, gmsh_box
 from heartpatch import geometry as geo
 from heartpatch.errors import ConfigError, MeshError, MissingTagError
 
@@ -89,67 +90,17 @@ def lv() -> geo.Geometry:
     return geo.lv_ellipsoid(resolution="default", cache_dir=False)
 
 
-BOX = (10.0, 20.0, 30.0)
 BOX_GROUPS = {"LV_ENDO": (11, "x", 0.0), "EPI": (22, "x", BOX[0]), "BASE": (33, "z", BOX[2])}
 
 
 def box_points_cells(size: float = 4.0):
     """A tetrahedral box [0,10]x[0,20]x[0,30] from gmsh: points, tets, and the tagged faces (triangles, tags)."""
-    import gmsh
-
-    gmsh.initialize(interruptible=False)
-    try:
-        gmsh.option.setNumber("General.Terminal", 0)
-        gmsh.option.setNumber("Mesh.MeshSizeMax", size)
-        gmsh.model.occ.addBox(0, 0, 0, *BOX)
-        gmsh.model.occ.synchronize()
-        gmsh.model.mesh.generate(3)
-        tags, coords, _ = gmsh.model.mesh.getNodes()
-        order = np.argsort(tags)
-        points = coords.reshape(-1, 3)[order]
-        index = np.empty(int(tags.max()) + 1, dtype=np.int64)
-        index[tags[order]] = np.arange(len(tags))
-        _, tet_nodes = gmsh.model.mesh.getElementsByType(4)
-        tets = index[tet_nodes.astype(np.int64)].reshape(-1, 4)
-        tris, values = [], []
-        for _, s in gmsh.model.getEntities(2):
-            box = np.array(gmsh.model.getBoundingBox(2, s)).reshape(2, 3)
-            for _name, (tag, axis, value) in BOX_GROUPS.items():
-                k = "xyz".index(axis)
-                if np.allclose(box[:, k], value, atol=1e-5):
-                    _, nodes = gmsh.model.mesh.getElementsByType(2, s)
-                    tris.append(index[nodes.astype(np.int64)].reshape(-1, 3))
-                    values.append(np.full(len(tris[-1]), tag))
-        return points, tets, np.concatenate(tris), np.concatenate(values)
-    finally:
-        gmsh.finalize()
+    return gmsh_box(BOX_GROUPS, size)[:4]
 
 
 def write_box_msh(path: Path, named: bool = True) -> dict[str, int]:
     """The box as gmsh .msh with one physical surface group per tagged face; returns facet counts per name."""
-    import gmsh
-
-    gmsh.initialize(interruptible=False)
-    counts = {}
-    try:
-        gmsh.option.setNumber("General.Terminal", 0)
-        gmsh.option.setNumber("Mesh.MeshSizeMax", 4.0)
-        vol = gmsh.model.occ.addBox(0, 0, 0, *BOX)
-        gmsh.model.occ.synchronize()
-        for name, (tag, axis, value) in BOX_GROUPS.items():
-            k = "xyz".index(axis)
-            boxes = {s: np.array(gmsh.model.getBoundingBox(2, s)).reshape(2, 3) for _, s in gmsh.model.getEntities(2)}
-            faces = [s for s, box in boxes.items() if np.allclose(box[:, k], value, atol=1e-5)]
-            gmsh.model.addPhysicalGroup(2, faces, tag, name=name if named else "")
-        gmsh.model.addPhysicalGroup(3, [vol], 1)
-        gmsh.model.mesh.generate(3)
-        for name, (tag, _, _) in BOX_GROUPS.items():
-            counts[name] = sum(len(gmsh.model.mesh.getElements(2, s)[1][0])
-                               for s in gmsh.model.getEntitiesForPhysicalGroup(2, tag))  # fmt: skip
-        gmsh.write(str(path))
-    finally:
-        gmsh.finalize()
-    return counts
+    return gmsh_box(BOX_GROUPS, 4.0, path, named)[4]
 
 
 def write_vtu(path: Path, points, tets, tris, values, array="gmsh:physical") -> None:

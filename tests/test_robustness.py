@@ -32,6 +32,7 @@ import pytest
 from typer.testing import CliRunner
 
 import heartpatch
+from _meshes import gmsh_box
 from heartpatch.cli import app
 from heartpatch.errors import ConfigError, HeartpatchError, MeshError, MissingTagError, SolverError
 
@@ -399,41 +400,8 @@ def lv_box_mesh(path: Path, size: float = 6.0) -> tuple[np.ndarray, np.ndarray, 
 
     Writes the gmsh .msh with named groups; returns points, tets, tagged triangles and their tags (1, 3, 4).
     """
-    import gmsh
-
-    groups = {"LV_ENDO": (1, 0, 0.0), "EPI": (3, 0, 10.0), "BASE": (4, 2, 30.0)}
-    gmsh.initialize(interruptible=False)
-    try:
-        gmsh.option.setNumber("General.Terminal", 0)
-        gmsh.option.setNumber("Mesh.MeshSizeMax", size)
-        vol = gmsh.model.occ.addBox(0, 0, 0, 10, 20, 30)
-        gmsh.model.occ.synchronize()
-        faces = {name: [] for name in groups}
-        for _, s in gmsh.model.getEntities(2):
-            box = np.array(gmsh.model.getBoundingBox(2, s)).reshape(2, 3)
-            for name, (_, axis, value) in groups.items():
-                if np.allclose(box[:, axis], value, atol=1e-6):
-                    faces[name].append(s)
-        for name, (tag, _, _) in groups.items():
-            gmsh.model.addPhysicalGroup(2, faces[name], tag, name=name)
-        gmsh.model.addPhysicalGroup(3, [vol], 1)
-        gmsh.model.mesh.generate(3)
-        gmsh.write(str(path))
-        tags, coords, _ = gmsh.model.mesh.getNodes()
-        index = np.empty(int(tags.max()) + 1, dtype=np.int64)
-        index[tags.astype(np.int64)] = np.arange(len(tags))
-        points = coords.reshape(-1, 3)
-        _, tet_nodes = gmsh.model.mesh.getElementsByType(4)
-        tets = index[tet_nodes.astype(np.int64)].reshape(-1, 4)
-        tris, values = [], []
-        for name, (tag, _, _) in groups.items():
-            for s in faces[name]:
-                _, nodes = gmsh.model.mesh.getElementsByType(2, s)
-                tris.append(index[nodes.astype(np.int64)].reshape(-1, 3))
-                values.append(np.full(len(tris[-1]), tag))
-        return points, tets, np.concatenate(tris), np.concatenate(values)
-    finally:
-        gmsh.finalize()
+    groups = {"LV_ENDO": (1, "x", 0.0), "EPI": (3, "x", 10.0), "BASE": (4, "z", 30.0)}
+    return gmsh_box(groups, size, path)[:4]
 
 
 def _vtu(path: Path, points, tets, tris, values) -> Path:
