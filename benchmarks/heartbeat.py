@@ -100,13 +100,14 @@ def main() -> None:
     ap.add_argument("--skip-speed", action="store_true")
     ap.add_argument("--skip-periodicity", action="store_true")
     ap.add_argument("--include", action="append", default=[], metavar="JSON",
-                    help="a speed worker's JSON measured earlier (same commit), listed with these runs")
+                    help="a worker's JSON measured earlier (with 'method': a periodicity run), listed with these runs")
     args = ap.parse_args()
     if args.worker:
         return worker(args)
     ranks = [int(r) for r in args.ranks.split(",")]
-    speed = [json.loads(Path(f).read_text()) for f in args.include]
-    periodicity = []
+    earlier = [json.loads(Path(f).read_text()) for f in args.include]
+    speed = [r for r in earlier if "method" not in r]
+    periodicity = [r for r in earlier if "method" in r]
     with tempfile.TemporaryDirectory() as tmp:
         if not args.skip_speed:
             for n in ranks:
@@ -114,10 +115,14 @@ def main() -> None:
                 speed.append(_common.run_worker(__file__, n, extra, Path(tmp) / f"speed{n}.json"))
         if not args.skip_periodicity:
             for i, (label, flags) in enumerate(PERIODICITY_RUNS):
+                if label in {r["method"] for r in periodicity}:
+                    continue  # included from an earlier run
                 extra = ["--resolution", "coarse", "--degree", "2", "--max-cycles", str(args.periodicity_cycles), *flags]
                 r = _common.run_worker(__file__, 1, extra, Path(tmp) / f"per{i}.json")
                 periodicity.append({**r, "method": label})
     speed.sort(key=lambda r: r["ranks"])
+    order = [label for label, _ in PERIODICITY_RUNS]
+    periodicity.sort(key=lambda r: order.index(r["method"]) if r["method"] in order else len(order))
     data = {"benchmark": "coupled heartbeat", "machine": _common.machine(), "speed": speed, "periodicity": periodicity}
     lines = [f"# Coupled heartbeat benchmark\n\nmachine: {data['machine']}\n",
              "runs (commit, date): " + "; ".join(f"{r.get('ranks')} rank(s) {r.get('commit', '?')} {r.get('date', '?')}"

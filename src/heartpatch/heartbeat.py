@@ -449,8 +449,10 @@ class CoupledHeartbeat:
         (2) at the volumes reached, an isovolumic contraction to the peak of each ventricle's activation table
         (the pressures are the multipliers of the fixed volumes), and (3) at peak activation an isovolumic
         deflation by 30 % of the filled volume, two points of the end-systolic PVR. A time-varying elastance
-        per ventricle is fitted to them: E_min and V_u by a line through the loaded EDPVR points (the stiffness
-        that filling sees), then E_max by least squares through the two peak points with that V_u. The
+        per ventricle (y = 0 passive, y = 1 at peak) is fitted to all these points (:func:`fit_elastance`). Its
+        one V_u is a compromise between the EDPVR and the ESPVR; fitting the EDPVR alone instead (V_u its
+        intercept) starts the first beat with a worse stroke volume and the later corrections converge more
+        slowly (calibrated coarse heart: 5 beats instead of 4 to 1e-3). The
         surrogate (:meth:`surrogate`) is run to its periodic state from the current 0D state (the same
         total blood volume) and the 3D heart, back at its passive state, is brought to the surrogate's
         ventricular volumes at t = 0 (:meth:`move_ventricles`). Costs about a tenth of a beat; the later
@@ -506,13 +508,7 @@ class CoupledHeartbeat:
         fits = {}
         for c in chambers:
             p, V, y = (np.asarray(a, dtype=float) for a in points[c])
-            filling = (y == 0.0) & (p > 0.0)  # the loaded EDPVR points: the slope the filling sees
-            E_min, c0 = np.polyfit(V[filling], p[filling], 1)
-            E_min = max(float(E_min), 1e-10)
-            V_u = float(np.clip(-c0 / E_min, 0.0, V[filling].min()))
-            active = y == 1.0
-            E_max = float(np.sum(p[active] * (V[active] - V_u)) / np.sum((V[active] - V_u) ** 2))
-            fits[c] = (E_min, max(E_max, E_min), V_u)
+            fits[c] = fit_elastance(np.zeros_like(p), p, V, y)
         surrogate = self.surrogate(fits)
         res = integrate(surrogate, self.x, t0=0.0, dt=1e-3, until_periodic=True, tol=1e-5, max_cycles=100)
         y = np.array(res.cycle_end_states[-1], dtype=float)
