@@ -290,6 +290,7 @@ resolution = "coarse"
 degree = 1
 [base.heartbeat]
 max_cycles = 1
+prefit = false   # one beat each from the same state (rest), so that healthy and fibrotic compare like with like
 dt_active = 0.05
 dt_passive = 0.2
 output_times = [0.2]

@@ -53,7 +53,7 @@ def fit_elastance(t, p, V, y) -> tuple[float, float, float]:
     return tuple(float(v) for v in sol.x)
 
 
-def corrected_fixed_point(S, y_k, z_k, history=(), change=None, tol: float = 1e-5, max_cycles: int = 150):
+def corrected_fixed_point(S, y_k, z_k, history=(), change=None, tol: float = 1e-9, max_cycles: int = 200):
     """Fixed point of the defect-corrected surrogate cycle map ``y -> S(y) + d_k + B (y - y_k)``.
 
     ``d_k = z_k - S(y_k)`` is the defect of the surrogate ``S`` at the last cycle (``z_k = F(y_k)``, the
@@ -510,7 +510,7 @@ class CoupledHeartbeat:
             p, V, y = (np.asarray(a, dtype=float) for a in points[c])
             fits[c] = fit_elastance(np.zeros_like(p), p, V, y)
         surrogate = self.surrogate(fits)
-        res = integrate(surrogate, self.x, t0=0.0, dt=1e-3, until_periodic=True, tol=1e-5, max_cycles=100)
+        res = integrate(surrogate, self.x, t0=0.0, dt=1e-3, until_periodic=True, tol=1e-9, max_cycles=200)
         y = np.array(res.cycle_end_states[-1], dtype=float)
         self.mech.u.x.array[:] = u_ed
         self.mech.u.x.scatter_forward()
@@ -525,7 +525,7 @@ class CoupledHeartbeat:
                 "seconds": time.perf_counter() - t_start}  # fmt: skip
 
     def correct_circulation(
-        self, history=(), move_ventricles: bool = True, tol: float = 1e-5, max_cycles: int = 150, dt: float = 1e-3
+        self, history=(), move_ventricles: bool = True, tol: float = 1e-9, max_cycles: int = 200, dt: float = 1e-3
     ) -> dict:
         """Start the next cycle from the fixed point of the defect-corrected surrogate (output space mapping).
 
