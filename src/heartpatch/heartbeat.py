@@ -374,8 +374,8 @@ class CoupledHeartbeat:
             V = self.mech.cavity_volumes()
             r.record(self.t, self.mech.pressures(), V, {c: self.activation(self.t, c) for c in V}, self.x, 0)
         r.cycle_start_index.append(len(r.t) - 1)
-        # the 0D state this cycle starts from: the recorded end of the previous cycle, unless a warm start moved the
-        # circulation since (then the periodicity error must compare with the state the cycle really began with)
+        # the 0D state this cycle starts from: the recorded end of the previous cycle, unless a prefit or correction
+        # moved the circulation since (then the periodicity error must compare with the state it really began with)
         x_start = self.x.copy()
         self._cycle_start_state = x_start
         t_start = time.perf_counter()
@@ -469,7 +469,7 @@ class CoupledHeartbeat:
         a_peak = {c: float(np.max(self.activation.alpha[c])) for c in chambers}
         for c in chambers:
             self.alpha[c].value = a0[c]
-        u_rest, p_rest = self.mech.u.x.array.copy(), self.mech.pressures()
+        rest = self._save()
         points = {c: ([], [], []) for c in chambers}  # (p, V, y)
 
         def add(res, y, last=None):
@@ -483,7 +483,7 @@ class CoupledHeartbeat:
         try:
             add(inflate(self.mech, self.solver, {c: p * MMHG_TO_KPA for c, p in zip(chambers, ed_pressures_mmHg)},
                         steps=steps), 0.0)  # fmt: skip
-            u_ed, p_ed, V_ed = self.mech.u.x.array.copy(), self.mech.pressures(), self.mech.cavity_volumes()
+            end_diastole, V_ed = self._save(), self.mech.cavity_volumes()
             W = np.array([V_ed[c] for c in chambers])
             zero = np.zeros((2, 2))
 
@@ -500,11 +500,7 @@ class CoupledHeartbeat:
         finally:
             for c in chambers:
                 self.alpha[c].value = a0[c]
-            self.mech.u.x.array[:] = u_rest
-            self.mech.u.x.scatter_forward()
-            self.mech.set_pressures(p_rest)
-            self.solver.invalidate_jacobian()
-            self._previous = None
+            self._restore(rest)
         fits = {}
         for c in chambers:
             p, V, y = (np.asarray(a, dtype=float) for a in points[c])
@@ -512,9 +508,7 @@ class CoupledHeartbeat:
         surrogate = self.surrogate(fits)
         res = integrate(surrogate, self.x, t0=0.0, dt=1e-3, until_periodic=True, tol=1e-9, max_cycles=200)
         y = np.array(res.cycle_end_states[-1], dtype=float)
-        self.mech.u.x.array[:] = u_ed
-        self.mech.u.x.scatter_forward()
-        self.mech.set_pressures(p_ed)
+        self._restore(end_diastole)
         self.move_ventricles({"LV": float(y[V_V_L]), "RV": float(y[V_V_R])}, steps=steps)
         V = self.mech.cavity_volumes()
         x = y.copy()
