@@ -11,7 +11,7 @@ import dolfinx.fem as fem
 import dolfinx.fem.petsc as fem_petsc
 from heartpatch.errors import ConfigError, MissingTagError
 from heartpatch.geometry import LVParameters, lv_ellipsoid
-from heartpatch.inflation import inflate, inflate_to_volume
+from heartpatch.inflation import inflate, inflate_to_volume, ramp_at_fixed_volumes
 from heartpatch.mechanics import CardiacMechanics
 from heartpatch.solver import BorderedNewton, NewtonOptions
 
@@ -141,6 +141,31 @@ def test_pressure_and_volume_control_agree(geometry):
     # the two pressure-volume curves lie on the same passive curve
     p_interp = np.interp(res2.volume["LV"], res.volume["LV"], res.pressure["LV"])
     assert np.allclose(p_interp, res2.pressure["LV"], rtol=0.05, atol=0.02)
+
+
+def test_isovolumic_ramp_holds_the_volume_and_matches_pressure_control(geometry):
+    """Stiffening the wall at fixed cavity volume raises the multiplier pressure; inflating the stiffer wall to
+    that pressure gives back the held volume (the same state, reached by the other control)."""
+    mu = fem.Constant(geometry.mesh, 10.0)
+    mech = CardiacMechanics(geometry, lambda F: neo_hookean(F, mu=mu), degree=1)
+    solver = BorderedNewton(mech)
+    inflate(mech, solver, {"LV": 1.0}, steps=3)
+    V_held = mech.cavity_volumes()["LV"]
+
+    def stiffen(lam):
+        mu.value = 10.0 * (1.0 + lam)
+
+    res = ramp_at_fixed_volumes(mech, solver, stiffen, ["LV"], steps=3)
+    assert np.allclose(res.volume["LV"], V_held, rtol=1e-8)
+    assert np.all(np.diff(res.pressure["LV"]) > 0), "a stiffer wall needs more pressure at the same volume"
+    p_stiff = res.pressure["LV"][-1]
+    assert p_stiff > 1.2
+
+    mech2 = CardiacMechanics(geometry, lambda F: neo_hookean(F, mu=20.0), degree=1)
+    res2 = inflate(mech2, BorderedNewton(mech2), {"LV": p_stiff}, steps=4)
+    assert res2.volume["LV"][-1] == pytest.approx(V_held, rel=1e-5)
+    with pytest.raises(ConfigError, match="no cavity"):
+        ramp_at_fixed_volumes(mech, solver, stiffen, ["RV"])
 
 
 def test_modified_newton_reaches_the_full_newton_solution(geometry):

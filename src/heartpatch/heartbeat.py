@@ -460,7 +460,7 @@ class CoupledHeartbeat:
         """
         if self.mech.dynamics is not None:
             raise ConfigError("the PV prefit of the circulation needs the quasi-static heartbeat")
-        from heartpatch.inflation import _ramp, inflate, inflate_to_volume
+        from heartpatch.inflation import inflate, inflate_to_volume, ramp_at_fixed_volumes
         from heartpatch.units import MMHG_TO_KPA
 
         t_start = time.perf_counter()
@@ -484,16 +484,12 @@ class CoupledHeartbeat:
             add(inflate(self.mech, self.solver, {c: p * MMHG_TO_KPA for c, p in zip(chambers, ed_pressures_mmHg)},
                         steps=steps), 0.0)  # fmt: skip
             end_diastole, V_ed = self._save(), self.mech.cavity_volumes()
-            W = np.array([V_ed[c] for c in chambers])
-            zero = np.zeros((2, 2))
 
             def apply(lam):
                 for c in chambers:
                     self.alpha[c].value = a0[c] + lam * (a_peak[c] - a0[c])
 
-            res = _ramp(self.mech, self.solver, apply, lambda: self.solver.solve(list(chambers), lambda p: (W, zero)),
-                        steps, 6, None)  # fmt: skip
-            add(res, 1.0, last=1)
+            add(ramp_at_fixed_volumes(self.mech, self.solver, apply, chambers, steps=steps), 1.0, last=1)
             V_rest = {c: points[c][1][0] for c in chambers}
             deflated = {c: V_ed[c] - 0.3 * (V_ed[c] - V_rest[c]) for c in chambers}
             add(inflate_to_volume(self.mech, self.solver, deflated, steps=2), 1.0, last=1)

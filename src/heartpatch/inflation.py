@@ -76,16 +76,35 @@ class InflationResult:
         return path
 
 
-def _ramp(
+def continuation(
     mechanics,
     solver,
     apply: Callable[[float], None],
     solve: Callable[[], int],
-    steps: int,
-    max_cuts: int,
-    callback: Callable[[float], None] | None,
+    steps: int = 10,
+    max_cuts: int = 6,
+    callback: Callable[[float], None] | None = None,
 ) -> InflationResult:
-    """Continuation in the load factor with step halving on failure."""
+    """Continuation in a load factor ``lam`` from 0 to 1 with step halving on failure.
+
+    The building block of every quasi-static ramp here.
+
+    Parameters
+    ----------
+    mechanics : heartpatch.mechanics.CardiacMechanics
+    solver : heartpatch.solver.BorderedNewton
+    apply : callable
+        ``apply(lam)`` sets the load at factor ``lam`` (pressures, target volumes, activation, ...).
+    solve : callable
+        Solves the balance at the load just applied and returns the Newton iterations; raises
+        :class:`heartpatch.errors.SolverError` on failure.
+    steps : int
+        Nominal number of increments; after a cut the increment grows back toward ``1 / steps``.
+    max_cuts : int
+        Halvings in a row allowed before giving up (the state is then the last converged one).
+    callback : callable, optional
+        Called with each converged load factor.
+    """
     if steps < 1:
         raise ConfigError(f"steps must be >= 1 (got {steps})")
     result = InflationResult()
@@ -147,7 +166,7 @@ def inflate(
     def apply(lam):
         mechanics.set_pressures({c: p0[c] + lam * (pressures[c] - p0[c]) for c in pressures})
 
-    return _ramp(mechanics, solver, apply, lambda: solver.solve(), steps, max_cuts, callback)
+    return continuation(mechanics, solver, apply, lambda: solver.solve(), steps, max_cuts, callback)
 
 
 def inflate_to_volume(
@@ -174,4 +193,35 @@ def inflate_to_volume(
         zero = np.zeros((len(controlled), len(controlled)))
         return solver.solve(controlled, lambda p: (target["W"], zero))
 
-    return _ramp(mechanics, solver, apply, solve, steps, max_cuts, callback)
+    return continuation(mechanics, solver, apply, solve, steps, max_cuts, callback)
+
+
+def ramp_at_fixed_volumes(
+    mechanics,
+    solver,
+    apply: Callable[[float], None],
+    cavities=None,
+    steps: int = 10,
+    max_cuts: int = 6,
+    callback=None,
+) -> InflationResult:
+    """Ramp any load (``apply(lam)``, e.g. the activation alpha) with the cavity volumes held at their current values.
+
+    The isovolumic test of the ventricles: the cavity pressures are the Lagrange multipliers of the fixed volumes
+    (the bordered system of SPEC 6 with the volume constraints as the 0D equations), so the result is the
+    pressure each cavity develops at constant volume as the load grows, e.g. points of the end-systolic
+    pressure-volume relationship when the load is the activation. Cavities not in ``cavities`` (default: all)
+    keep their given pressure.
+    """
+    cavities = list(mechanics.cavities if cavities is None else cavities)
+    unknown = set(cavities) - set(mechanics.cavities)
+    if unknown:
+        raise ConfigError(f"no cavity {sorted(unknown)} in this geometry (cavities: {mechanics.cavities})")
+    V = mechanics.cavity_volumes()
+    W = np.array([V[c] for c in cavities])
+    zero = np.zeros((len(cavities), len(cavities)))
+
+    def solve():
+        return solver.solve(cavities, lambda p: (W, zero))
+
+    return continuation(mechanics, solver, apply, solve, steps, max_cuts, callback)
