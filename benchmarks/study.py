@@ -7,6 +7,11 @@ process; ``jobs`` of them at a time), cycles run and the periodicity error of th
 
     python benchmarks/study.py --preset quick              # the README's main job (~20 min on 2 cores)
     python benchmarks/study.py --preset default --out DIR  # the 22 variants on the default heart (hours)
+
+A study that was interrupted and resumed spans several invocations of the runner; its ``run.json`` records the
+last one only. Pass the wall time of each earlier invocation whose finished variants the last one took from the
+cache with ``--earlier-invocation-seconds`` (from the variants' run logs); the total is then their sum, and the
+figures say so.
 """
 
 from __future__ import annotations
@@ -45,6 +50,8 @@ def main() -> None:
     ap.add_argument("--preset", default="quick", help="a preset of the paper study, or 'default' for none")
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--out", type=Path, help="results directory (default: a fresh temporary one)")
+    ap.add_argument("--earlier-invocation-seconds", type=float, action="append", default=[], metavar="S",
+                    help="wall time of an earlier invocation of the same study, whose finished variants were reused")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         out = args.out or Path(tmp) / "study"
@@ -57,11 +64,19 @@ def main() -> None:
             subprocess.run(cmd, check=True)
             print(f"study took {time.perf_counter() - t0:.0f} s")
         data = {"benchmark": "paper study", "machine": _common.machine(), **summarise(out)}
+    data["last_invocation_seconds"] = data["wall_seconds"]
+    data["earlier_invocations_seconds"] = args.earlier_invocation_seconds
+    data["wall_seconds"] += sum(args.earlier_invocation_seconds)
+    split = ""
+    if args.earlier_invocation_seconds:
+        parts = " + ".join(f"{s:.0f}" for s in [*args.earlier_invocation_seconds, data["last_invocation_seconds"]])
+        n = len(args.earlier_invocation_seconds) + 1
+        split = f" = {parts} s over {n} invocations (the last reused the finished variants of the earlier)"
     lines = [
         f"# Paper study benchmark, preset {data['preset'] or 'default'}\n",
         f"machine: {data['machine']}\n",
         f"total wall time: {data['wall_seconds']:.0f} s ({data['wall_seconds'] / 60:.1f} min) for "
-        f"{len(data['variants'])} variants, {data['jobs']} at a time\n",
+        f"{len(data['variants'])} variants, {data['jobs']} at a time{split}\n",
         "| variant | state | wall s | cycles | periodicity error (last cycle) | LV SV mL |",
         "|---|---|---|---|---|---|",
     ]
