@@ -52,6 +52,8 @@ def main() -> None:
     ap.add_argument("--out", type=Path, help="results directory (default: a fresh temporary one)")
     ap.add_argument("--earlier-invocation-seconds", type=float, action="append", default=[], metavar="S",
                     help="wall time of an earlier invocation of the same study, whose finished variants were reused")
+    ap.add_argument("--remark", action="append", default=[],
+                    help="a line on the conditions of the run (e.g. other work on the machine), kept with the figures")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         out = args.out or Path(tmp) / "study"
@@ -67,6 +69,7 @@ def main() -> None:
     data["last_invocation_seconds"] = data["wall_seconds"]
     data["earlier_invocations_seconds"] = args.earlier_invocation_seconds
     data["wall_seconds"] += sum(args.earlier_invocation_seconds)
+    data["remarks"] = args.remark
     split = ""
     if args.earlier_invocation_seconds:
         parts = " + ".join(f"{s:.0f}" for s in [*args.earlier_invocation_seconds, data["last_invocation_seconds"]])
@@ -77,6 +80,7 @@ def main() -> None:
         f"machine: {data['machine']}\n",
         f"total wall time: {data['wall_seconds']:.0f} s ({data['wall_seconds'] / 60:.1f} min) for "
         f"{len(data['variants'])} variants, {data['jobs']} at a time{split}\n",
+        *(f"remark: {r}\n" for r in args.remark),
         "| variant | state | wall s | cycles | periodicity error (last cycle) | LV SV mL |",
         "|---|---|---|---|---|---|",
     ]
