@@ -230,3 +230,23 @@ def test_prefit_keeps_blood_volume_and_starts_near_the_periodic_state(one_beat, 
     _, rest = make_heartbeat(cache=cache)
     rest.run(max_cycles=1, prefit=False)
     assert hb_prefit.result.periodicity_errors[0] < 0.9 * rest.result.periodicity_errors[0]
+
+
+def test_periodicity_error_compares_with_the_corrected_start(one_beat):
+    """After a correction moved the circulation and the 3D ventricles, the next cycle's periodicity error (SPEC 7)
+    measures how far it ends from where it really started, 0D state and 3D cavity pressures, not from the
+    previous cycle's end (which would count the correction itself as non-periodicity)."""
+    _, _, ckpt, cache = one_beat
+    _, hb = make_heartbeat(cache=cache)
+    hb.load(ckpt, resume=True)
+    hb.run_cycle()
+    p_end = hb.mech.pressures()
+    info = hb.correct_circulation(history=[], move_ventricles=True)
+    assert info["ventricles_moved"]
+    x0, p0 = hb.x.copy(), hb.mech.pressures()
+    assert p0["LV"] != pytest.approx(p_end["LV"], rel=1e-3), "the correction moved the LV (the test's premise)"
+    hb.run_cycle()
+    r = hb.result
+    now = (r.p["LV"][-1], r.p["RV"][-1])
+    expected = hb.circ.periodicity_error(hb.x, x0, hb.t, now, (p0["LV"], p0["RV"]))
+    assert r.periodicity_errors[-1] == pytest.approx(expected, rel=1e-12)

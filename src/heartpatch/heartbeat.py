@@ -374,9 +374,11 @@ class CoupledHeartbeat:
             V = self.mech.cavity_volumes()
             r.record(self.t, self.mech.pressures(), V, {c: self.activation(self.t, c) for c in V}, self.x, 0)
         r.cycle_start_index.append(len(r.t) - 1)
-        # the 0D state this cycle starts from: the recorded end of the previous cycle, unless a prefit or correction
-        # moved the circulation since (then the periodicity error must compare with the state it really began with)
+        # the state this cycle starts from: the recorded end of the previous cycle, unless a prefit or correction
+        # moved the circulation and the 3D ventricles since; the periodicity error compares with the state the
+        # cycle really began with, the 0D state and the 3D cavity pressures (the recorded sample is the old end)
         x_start = self.x.copy()
+        p_start = self.mech.pressures()
         self._cycle_start_state = x_start
         t_start = time.perf_counter()
         t_end = (round(self.t / self.T) + 1) * self.T
@@ -405,13 +407,9 @@ class CoupledHeartbeat:
         self.t = t_end
         self._cycle_end_state = self.x.copy()
         r.cycle_seconds.append(time.perf_counter() - t_start)
-        if len(r.cycle_start_index) >= 1:
-            i0 = r.cycle_start_index[-1]
-            prev = x_start
-            p_prev = (r.p["LV"][i0], r.p["RV"][i0])
-            p_now = (r.p["LV"][-1], r.p["RV"][-1])
-            err = self.circ.periodicity_error(self.x, prev, self.t, p_now, p_prev)
-            r.periodicity_errors.append(err)
+        p_prev = (p_start["LV"], p_start["RV"])
+        p_now = (r.p["LV"][-1], r.p["RV"][-1])
+        r.periodicity_errors.append(self.circ.periodicity_error(self.x, x_start, self.t, p_now, p_prev))
 
     def surrogate(self, fits: dict | None = None) -> SysPulModel:
         """A 0D-only model of this circulation whose ventricles are elastances fitted to the last 3D cycle.
