@@ -450,7 +450,8 @@ class CoupledHeartbeat:
         per ventricle (y = 0 passive, y = 1 at peak) is fitted to all these points (:func:`fit_elastance`). Its
         one V_u is a compromise between the EDPVR and the ESPVR; fitting the EDPVR alone instead (V_u its
         intercept) starts the first beat with a worse stroke volume and the later corrections converge more
-        slowly (calibrated coarse heart: 5 beats instead of 4 to 1e-3). The
+        slowly (calibrated coarse heart: 5 beats instead of 4 to 1e-3, measured before the periodicity error compared
+        with the corrected start). The
         surrogate (:meth:`surrogate`) is run to its periodic state from the current 0D state (the same
         total blood volume) and the 3D heart, back at its passive state, is brought to the surrogate's
         ventricular volumes at t = 0 (:meth:`move_ventricles`). Costs about a tenth of a beat; the later
@@ -588,8 +589,8 @@ class CoupledHeartbeat:
           from the fixed point of the defect-corrected surrogate, with secants from the earlier cycles of this
           run (except a first cycle from rest, far from the periodic state and not in the linear range).
 
-        Calibrated coarse heart (benchmarks/heartbeat.py): periodic to 1e-3 in 4 beats with both, against more
-        than 7 with neither.
+        Calibrated coarse heart (benchmarks/heartbeat.py): periodic to 1e-3 in 3 beats with both, 4 without the
+        prefit, more than 7 with neither; the default heart (P2) in 3 with both.
         """
         done = len(self.result.cycle_start_index)
         if done >= min_cycles and self.result.periodicity_errors and self.result.periodicity_errors[-1] < tol:
