@@ -76,6 +76,13 @@ class InflationResult:
         return path
 
 
+def _check_cavities(mechanics, names) -> None:
+    """Raise :class:`ConfigError` if a cavity in ``names`` is not one of the geometry's."""
+    unknown = set(names) - set(mechanics.cavities)
+    if unknown:
+        raise ConfigError(f"no cavity {sorted(unknown)} in this geometry (cavities: {mechanics.cavities})")
+
+
 def continuation(
     mechanics,
     solver,
@@ -158,9 +165,7 @@ def inflate(
     steps : int
         Nominal number of load increments.
     """
-    unknown = set(pressures) - set(mechanics.cavities)
-    if unknown:
-        raise ConfigError(f"no cavity {sorted(unknown)} in this geometry (cavities: {mechanics.cavities})")
+    _check_cavities(mechanics, pressures)
     p0 = mechanics.pressures()
 
     def apply(lam):
@@ -176,9 +181,7 @@ def inflate_to_volume(
 
     Cavities not in ``volumes`` keep their current (given) pressure.
     """
-    unknown = set(volumes) - set(mechanics.cavities)
-    if unknown:
-        raise ConfigError(f"no cavity {sorted(unknown)} in this geometry (cavities: {mechanics.cavities})")
+    _check_cavities(mechanics, volumes)
     for c, v in volumes.items():
         if not v > 0:
             raise ConfigError(f"target volume of {c} must be positive (got {v} mm^3)")
@@ -214,9 +217,7 @@ def ramp_at_fixed_volumes(
     keep their given pressure.
     """
     cavities = list(mechanics.cavities if cavities is None else cavities)
-    unknown = set(cavities) - set(mechanics.cavities)
-    if unknown:
-        raise ConfigError(f"no cavity {sorted(unknown)} in this geometry (cavities: {mechanics.cavities})")
+    _check_cavities(mechanics, cavities)
     V = mechanics.cavity_volumes()
     W = np.array([V[c] for c in cavities])
     zero = np.zeros((len(cavities), len(cavities)))
