@@ -1,0 +1,417 @@
+"""The study runner: every variant in its own process, on this machine or on a Dask cluster (SPEC 10).
+
+:func:`run_study` runs every variant that is not cached as an independent process (``python -m heartpatch.study
+--worker JOB``, optionally under ``mpiexec -n M``), ``jobs`` at a time on this machine or as tasks of a Dask
+distributed cluster that share the results directory through the file system. Each variant is computed in its
+work directory and published atomically (:mod:`heartpatch.study.store`); a failed variant is recorded and the
+others carry on; a variant with ``start_from`` waits for the variant whose final state it starts from.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+import traceback
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+from mpi4py import MPI
+
+import heartpatch
+from heartpatch.config import CaseConfig, validate
+from heartpatch.errors import ConfigError, HeartpatchError
+from heartpatch.study.spec import Study, Variant
+from heartpatch.study.store import (
+    StatusFile,
+    clear_status,
+    error_message,
+    finished_record,
+    is_finished,
+    log_path,
+    plan_study,
+    prepare_work_dir,
+    publish_variant,
+    read_status,
+    record_failure,
+    variant_run,
+    variants_path,
+    work_dir,
+    write_error,
+    write_job,
+    write_run_json,
+    write_study_json,
+)
+from heartpatch.study_runs import run_case
+
+
+class StudyFailedError(HeartpatchError):
+    """Some variants of a study failed (the others finished); their messages are in the results table."""
+
+    exit_code = 1
+
+
+# ==============================================================================================================
+# One variant in its own process
+# ==============================================================================================================
+def make_job(variant: Variant, out: str | Path, ranks: int = 1) -> dict:
+    """Everything a worker needs to compute ``variant`` (JSON-able, so it can travel to a Dask worker)."""
+    return {
+        "name": variant.name,
+        "label": variant.label,
+        "data": variant.data,
+        "hash": variant.hash,
+        "case_hash": variant.case_hash,
+        "max_cycles": variant.config["heartbeat"]["max_cycles"],
+        "variants_dir": str(variants_path(out).resolve()),
+        "ranks": int(ranks),
+        "start_from": variant.start_from,
+        "restart": None if variant.start_from is None
+        else str(variant_run(out, variant.start_from).checkpoint.resolve()),
+    }
+
+
+def worker_command(job_file: Path, ranks: int = 1) -> list[str]:
+    """``python -m heartpatch.study --worker JOB`` (under the venv's ``mpiexec -n ranks`` if ranks > 1)."""
+    cmd = [sys.executable, "-m", "heartpatch.study", "--worker", str(job_file)]
+    if ranks > 1:
+        mpiexec = Path(sys.executable).parent / "mpiexec"
+        if not mpiexec.exists():
+            found = shutil.which("mpiexec")
+            if found is None:
+                raise ConfigError(f"--ranks-per-job {ranks} needs mpiexec (not found next to {sys.executable})")
+            mpiexec = Path(found)
+        cmd = [str(mpiexec), "-n", str(ranks), *cmd]
+    return cmd
+
+
+def execute_job(job: dict, stop: threading.Event | None = None, on_start=None) -> dict:
+    """Compute one variant in a child process and publish it atomically; returns its outcome.
+
+    The work directory ``<name>.tmp-<case hash>`` survives a crash or an interruption, and the next attempt
+    resumes from its checkpoint (:func:`heartpatch.study_runs.run_case` with ``resume=True``). If the previous
+    finished result has the same physics (only the cycle budget or the output times changed), the attempt starts
+    from a copy of it. Runs in a thread of the local runner or in a Dask worker (no shared state but the files).
+
+    Returns ``{"name", "state": "done" | "failed" | "interrupted", "seconds", "message"}``.
+    """
+    name = job["name"]
+    vdir = Path(job["variants_dir"])
+    tmp = prepare_work_dir(vdir, name, job["case_hash"], job["max_cycles"])
+    job_file = write_job(tmp, job)
+    env = dict(os.environ)
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        env.setdefault(var, "1")
+    t0 = time.perf_counter()
+    with open(log_path(tmp), "a") as log:
+        log.write(f"\n=== {time.strftime('%Y-%m-%d %H:%M:%S')} {' '.join(worker_command(job_file, job['ranks']))}\n")
+        log.flush()
+        proc = subprocess.Popen(worker_command(job_file, job["ranks"]), stdout=log, stderr=subprocess.STDOUT,
+                                stdin=subprocess.DEVNULL, env=env, start_new_session=True)  # fmt: skip
+        if on_start is not None:
+            on_start(name, proc)
+        rc = proc.wait()
+    seconds = time.perf_counter() - t0
+    if stop is not None and stop.is_set():
+        return {"name": name, "state": "interrupted", "seconds": seconds, "message": "interrupted"}
+    if rc == 0 and is_finished(tmp):
+        record = {
+            "name": name,
+            "label": job["label"],
+            "hash": job["hash"],
+            "case_hash": job["case_hash"],
+            "heartpatch_version": heartpatch.__version__,
+            "wall_seconds": seconds,
+            "ranks": job["ranks"],
+            "host": os.uname().nodename,
+            "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
+        }
+        publish_variant(vdir, name, tmp, record)
+        return {"name": name, "state": "done", "seconds": seconds, "message": ""}
+    message = error_message(tmp, rc)
+    record_failure(vdir, name, {
+        "name": name, "hash": job["hash"], "message": message, "returncode": rc, "log": str(log_path(tmp)),
+        "wall_seconds": seconds, "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
+    })  # fmt: skip
+    return {"name": name, "state": "failed", "seconds": seconds, "message": message}
+
+
+def worker_main(job_file: str | Path) -> int:
+    """Entry point of a variant's process: run its case in its work directory; errors go to ``error.json``."""
+    job_file = Path(job_file)
+    tmp = job_file.parent
+    comm = MPI.COMM_WORLD
+    job = json.loads(job_file.read_text())
+    status = StatusFile(tmp, comm.rank == 0, int(job["data"].get("heartbeat", {}).get("max_cycles", 0)))
+    try:
+        cfg = validate(CaseConfig, job["data"], source=f"variant '{job['name']}'")
+        status.update(stage="building", max_cycles=cfg.heartbeat.max_cycles)
+        run_case(cfg, tmp, comm, restart=job.get("restart"), resume=True, progress=status.progress)
+        return 0
+    except BaseException as exc:  # every failure is recorded for the study table
+        if comm.rank == 0:
+            user = isinstance(exc, HeartpatchError)
+            write_error(tmp, {
+                "type": type(exc).__name__,
+                "message": str(exc) if user or str(exc) else repr(exc),
+                "traceback": None if user else traceback.format_exc(),
+            })  # fmt: skip
+        traceback.print_exc()
+        if isinstance(exc, KeyboardInterrupt):
+            return 130
+        if isinstance(exc, HeartpatchError):
+            return exc.exit_code
+        if comm.size > 1:
+            comm.Abort(1)
+        return 1
+
+
+# ==============================================================================================================
+# The sweep
+# ==============================================================================================================
+@dataclass
+class VariantState:
+    """What the progress display shows of one variant."""
+
+    name: str
+    label: str
+    group: str
+    state: str = "queued"  # queued | running | done | failed | cached | interrupted
+    detail: str = ""
+    seconds: float | None = None
+    message: str = ""
+    started: float | None = None
+
+
+_STYLE = {"queued": "dim", "running": "bold blue", "done": "green", "cached": "cyan", "failed": "bold red",
+          "interrupted": "yellow"}  # fmt: skip
+
+
+def progress_table(states: dict[str, VariantState], title: str = ""):
+    """The rich table of every variant's state."""
+    from rich.table import Table
+
+    table = Table(title=title, expand=False)
+    for col in ("variant", "group", "state", "progress", "time"):
+        table.add_column(col, no_wrap=col != "progress")
+    for s in states.values():
+        secs = s.seconds if s.seconds is not None else (time.time() - s.started if s.started else None)
+        detail = s.message[:90] if s.state == "failed" else s.detail
+        table.add_row(s.label, s.group, f"[{_STYLE.get(s.state, '')}]{s.state}[/]", detail,
+                      "" if secs is None else f"{secs:6.0f} s")  # fmt: skip
+    return table
+
+
+def _refresh_running(st: VariantState, work: Path) -> None:
+    s = read_status(work)
+    if s is None:
+        return
+    st.state = "running"
+    st.started = s.get("started", st.started)
+    if s.get("stage") == "running":
+        mc = s.get("max_cycles")
+        st.detail = f"cycle {s.get('cycle')}" + (f"/{mc}" if mc else "") + (f", {s['phase']}" if s.get("phase") else "")
+    else:
+        st.detail = str(s.get("stage", ""))
+
+
+def _dask_client(scheduler: str, study: Study, ranks: int):
+    """A Dask client for ``--scheduler ADDRESS`` or, with ``--scheduler slurm``, a dask-jobqueue SLURM cluster."""
+    try:
+        from distributed import Client
+    except ImportError:
+        raise ConfigError(
+            "--scheduler needs Dask distributed, which is not installed: pip install 'dask[distributed]'"
+        ) from None
+    if scheduler != "slurm":
+        return Client(scheduler, timeout="30s"), None
+    if study.cluster is None:
+        raise ConfigError(f"--scheduler slurm needs a [cluster] section in the study file {study.source}")
+    try:
+        from dask_jobqueue import SLURMCluster
+    except ImportError:
+        raise ConfigError(
+            "--scheduler slurm needs dask-jobqueue, which is not installed: pip install dask-jobqueue"
+        ) from None
+    c = study.cluster
+    if ranks > c.cores:
+        raise ConfigError(f"--ranks-per-job {ranks} exceeds cluster.cores = {c.cores}")
+    # one worker thread per SLURM job: one variant at a time, its MPI ranks on the job's cores
+    cluster = SLURMCluster(cores=1, processes=1, job_cpu=c.cores, memory=c.memory, walltime=c.walltime,
+                           queue=c.queue, account=c.account, job_extra_directives=c.job_extra_directives,
+                           job_script_prologue=c.job_script_prologue)  # fmt: skip
+    cluster.scale(jobs=c.jobs)
+    return Client(cluster), cluster
+
+
+def run_study(study: Study, out: str | Path, jobs: int = 2, ranks_per_job: int = 1, scheduler: str | None = None,
+              only: list[str] | None = None, console=None) -> dict[str, VariantState]:  # fmt: skip
+    """Run every variant of ``study`` (or of ``only``) that is not cached in ``out``; returns their final states.
+
+    ``jobs`` variants run at a time as child processes (each on ``ranks_per_job`` MPI ranks), or, with
+    ``scheduler`` (a Dask scheduler address or "slurm"), as tasks of a Dask cluster that share ``out`` through
+    the file system. A failed variant is recorded (``variants/<name>.failed.json``) and the others carry on.
+    Ctrl-C stops the running variants (their checkpoints stay for the next run) and re-raises.
+    """
+    from rich.console import Console
+    from rich.live import Live
+
+    if jobs < 1 or ranks_per_job < 1:
+        raise ConfigError(f"--jobs ({jobs}) and --ranks-per-job ({ranks_per_job}) must be at least 1")
+    console = console or Console(stderr=True)
+    out = Path(out)
+    variants_path(out).mkdir(parents=True, exist_ok=True)
+    write_study_json(study, out)  # the whole study, for the report; ``only`` restricts what is run
+    study = study.select(only)
+    plan = plan_study(study, out)
+    states = {n: VariantState(n, v.label, v.group) for n, v in study.variants.items()}
+    for n, p in plan.items():
+        if p == "cached":
+            rec = finished_record(out, n)
+            states[n].state, states[n].seconds, states[n].detail = "cached", rec.get("wall_seconds"), "up to date"
+        elif p == "resume":
+            states[n].detail = "will resume"
+    todo = [study.variants[n] for n, p in plan.items() if p != "cached"]
+    for v in todo:
+        clear_status(work_dir(out, v))
+    t_start = time.time()
+    title = f"study {study.name}" + (f" (preset {study.preset})" if study.preset else "")
+    stop = threading.Event()
+    procs: dict[str, subprocess.Popen] = {}
+    lock = threading.Lock()
+
+    def on_start(name, proc):
+        with lock:
+            procs[name] = proc
+        states[name].state, states[name].started, states[name].detail = "running", time.time(), "starting"
+
+    client = cluster = pool = None
+    futures = {}
+    if scheduler is None:
+        pool = ThreadPoolExecutor(max_workers=jobs)
+    else:
+        client, cluster = _dask_client(scheduler, study, ranks_per_job)
+
+    def submit(v: Variant) -> None:
+        job = make_job(v, out, ranks_per_job)
+        if pool is not None:
+            futures[v.name] = pending[v.name] = pool.submit(execute_job, job, stop, on_start)
+        else:
+            futures[v.name] = pending[v.name] = client.submit(execute_job, job, key=f"{v.name}-{v.hash}", pure=False)
+
+    # a variant that starts from another one's final state waits until that one is finished
+    pending: dict = {}
+    todo_names = {v.name for v in todo}
+    waiting = {v.name: v for v in todo if v.start_from is not None and v.start_from in todo_names}
+    for v in todo:
+        if v.name in waiting:
+            states[v.name].detail = f"waits for {study.variants[v.start_from].label}"
+            continue
+        start = finished_record(out, v.start_from) if v.start_from is not None else None
+        if v.start_from is not None and (start is None or start.get("hash") != v.start_hash):
+            states[v.name].state = "failed"
+            states[v.name].message = (f"its start state, variant '{v.start_from}', is not computed (run it too, or "
+                                      "drop it from --only)")  # fmt: skip
+            continue
+        submit(v)
+    try:
+        with Live(progress_table(states, title), console=console, refresh_per_second=2, transient=False) as live:
+            while pending or waiting:
+                if not pending:  # only variants whose start failed are left
+                    for name, v in list(waiting.items()):
+                        del waiting[name]
+                        states[name].state, states[name].detail = "failed", ""
+                        states[name].message = f"its start state, variant '{v.start_from}', failed"
+                        live.console.print(f"[red]failed[/] {states[name].label}: {states[name].message}")
+                    break
+                for name, fut in list(pending.items()):
+                    st = states[name]
+                    if not fut.done():
+                        _refresh_running(st, work_dir(out, study.variants[name]))
+                        continue
+                    del pending[name]
+                    try:
+                        res = fut.result()
+                    except Exception as exc:  # the job itself broke (not the variant's solve)
+                        res = {"state": "failed", "seconds": None, "message": f"{type(exc).__name__}: {exc}"}
+                    st.state, st.seconds, st.message = res["state"], res["seconds"], res["message"]
+                    st.detail = "" if st.state != "done" else _done_detail(out, name)
+                    colour = _STYLE.get(st.state, "")
+                    live.console.print(f"[{colour}]{st.state}[/] {st.label}" + (f": {st.message}" if st.message else ""))
+                    for w in [w for w in waiting.values() if w.start_from == name]:
+                        if st.state == "done":
+                            del waiting[w.name]
+                            states[w.name].detail = ""
+                            submit(w)
+                        elif st.state == "failed":
+                            del waiting[w.name]
+                            states[w.name].state, states[w.name].detail = "failed", ""
+                            states[w.name].message = f"its start state, variant '{name}', failed"
+                            live.console.print(f"[red]failed[/] {states[w.name].label}: {states[w.name].message}")
+                live.update(progress_table(states, title))
+                if pending:
+                    time.sleep(0.5)
+            live.update(progress_table(states, title))
+    except KeyboardInterrupt:
+        stop.set()
+        _stop_processes(procs, lock)
+        for name in [*pending, *waiting]:
+            states[name].state = "interrupted"
+        raise
+    finally:
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)
+        if client is not None:
+            if stop.is_set():
+                client.cancel(list(futures.values()))
+            client.close()
+        if cluster is not None:
+            cluster.close()
+        _write_run_json(out, study, states, time.time() - t_start, jobs, ranks_per_job, scheduler)
+    return states
+
+
+def _done_detail(out: Path, name: str) -> str:
+    try:
+        m = variant_run(out, name).read_metrics()
+    except (OSError, ValueError):
+        m = {}
+    cycles, periodic = m.get("cycles"), m.get("periodic")
+    err = (m.get("periodicity_errors") or [None])[-1]
+    return f"{cycles} cycles" + ("" if err is None else f", periodicity {err:.1e}") + ("" if periodic else " (not periodic)")
+
+
+def _stop_processes(procs: dict, lock: threading.Lock, grace: float = 10.0) -> None:
+    """SIGINT to each running variant's process group (its own session), SIGKILL after ``grace`` seconds."""
+    with lock:
+        running = [p for p in procs.values() if p.poll() is None]
+    for p in running:
+        try:
+            os.killpg(p.pid, signal.SIGINT)
+        except ProcessLookupError:
+            pass
+    deadline = time.time() + grace
+    for p in running:
+        try:
+            p.wait(timeout=max(0.1, deadline - time.time()))
+        except subprocess.TimeoutExpired:
+            try:
+                os.killpg(p.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+
+
+def _write_run_json(out: Path, study: Study, states: dict[str, VariantState], seconds: float, jobs: int, ranks: int,
+                    scheduler: str | None) -> None:  # fmt: skip
+    write_run_json(out, {
+        "study": study.name, "preset": study.preset, "jobs": jobs, "ranks_per_job": ranks, "scheduler": scheduler,
+        "wall_seconds": seconds,
+        "variants": {n: {"state": s.state, "seconds": s.seconds, "message": s.message} for n, s in states.items()},
+    })  # fmt: skip
+
