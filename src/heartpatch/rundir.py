@@ -145,6 +145,10 @@ class RunDirectory:
         """The self-contained VTU snapshot of the 0-based ``cycle`` at ``t = fraction * T``."""
         return self.fields / f"cycle{cycle:02d}_{fraction:.3f}T.vtu"
 
+    def snapshot_pattern(self, fraction: float) -> str:
+        """How the snapshots at ``t = fraction * T`` are named, relative to the run (for messages)."""
+        return f"{self.fields.name}/cycleNN_{fraction:.3f}T.vtu"
+
     def snapshots(self) -> dict[tuple[int, float], Path]:
         """Every VTU snapshot present, keyed by (cycle, fraction of the period)."""
         found = {}

@@ -1,0 +1,233 @@
+"""The study report page: tables, figures and the paper's findings in ``report.html`` (SPEC 9, 10).
+
+:func:`build_report` reads a study results directory (``study.json`` and the finished ``variants/<name>/``) and
+writes, without recomputing anything,
+
+``metrics.csv``        one row per variant: LV and RV EDV, ESV, SV, EF, SW, peak pressure, the LV fractional
+                       recoveries FR = (X - X_f) / (X_h - X_f) of SV, SW, EF and peak pressure against the
+                       variant's reference f and the healthy case h, the paper's Table 3 values and their FR,
+                       cycles, periodicity, wall time, or the failure message;
+``findings.json``      the paper's findings checked on this study and on the paper's own table;
+``figures/``           LV/RV PV loops by group, metrics and FR against the patch activation, fiber stretch
+                       lambda_f at t = 0.2 T of selected variants (pyvista, off screen);
+``report.html``        all of it with the study configuration and provenance.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import html
+from pathlib import Path
+
+import numpy as np
+
+import heartpatch
+from heartpatch.output import atomic_write_json, atomic_write_text
+from heartpatch.report.figures import (
+    plot_metrics_vs_activation,
+    plot_pv_groups,
+    plot_recovery_vs_activation,
+    render_fiber_stretch,
+)
+from heartpatch.report.findings import (
+    FR_METRICS,
+    METRICS,
+    PUMP_METRICS,
+    Finding,
+    check_findings,
+    fmt,
+    metrics_rows,
+    model_values,
+    paper_values,
+    write_csv,
+)
+from heartpatch.report.results import VariantResult, collect_results
+from heartpatch.study.spec import Study
+from heartpatch.study.store import read_run_json, read_study_json
+
+_CSS = """
+body { font-family: -apple-system, Helvetica, Arial, sans-serif; margin: 2em auto; max-width: 1300px; color: #222; }
+table { border-collapse: collapse; margin: 1em 0; font-size: 0.85em; }
+th, td { border: 1px solid #ccc; padding: 3px 7px; text-align: right; vertical-align: top; }
+th { background: #f0f0f0; } td.l, th.l { text-align: left; }
+tr.failed td { background: #fde2e2; } tr.missing td, tr.outdated td { background: #f7f7f7; color: #888; }
+.holds { color: #1e7d32; font-weight: bold; } .nothold { color: #b71c1c; font-weight: bold; }
+.na { color: #888; } img { max-width: 100%; border: 1px solid #ddd; margin: 0.5em 0; }
+pre { background: #f7f7f7; padding: 1em; overflow-x: auto; font-size: 0.8em; } .small { font-size: 0.8em; color: #555; }
+"""
+
+
+def _e(x) -> str:
+    return html.escape(str(x))
+
+
+def _verdict(f: Finding | None) -> str:
+    if f is None:
+        return '<span class="na">-</span>'
+    cls = {True: "holds", False: "nothold", None: "na"}[f.holds]
+    return f'<span class="{cls}">{f.verdict}</span><br><span class="small">{_e(f.detail)}</span>'
+
+
+def _img(path: Path | None, out: Path, caption: str = "") -> str:
+    if path is None:
+        return ""
+    rel = path.relative_to(out).as_posix()
+    return f'<figure><img src="{_e(rel)}" alt="{_e(caption)}"><figcaption class="small">{_e(caption)}</figcaption></figure>'
+
+
+def _metrics_table(rows: list[dict]) -> str:
+    head = ["variant", "group", "state", "EDV", "ESV", "SV", "EF", "SW", "peak p", "FR SV", "FR SW", "FR EF",
+            "FR peak", "paper SV", "paper SW", "paper EF", "paper peak", "paper FR SV", "paper FR SW"]  # fmt: skip
+    units = ["", "", "", "mL", "mL", "mL", "", "J", "mmHg", "", "", "", "", "mL", "J", "", "mmHg", "", ""]
+    h = "".join(f'<th class="{"l" if i < 3 else ""}">{_e(c)}{"<br>[" + u + "]" if u else ""}</th>'
+                for i, (c, u) in enumerate(zip(head, units, strict=True)))  # fmt: skip
+    body = []
+    for r in rows:
+        cells = [f'<td class="l">{_e(r["label"])}</td>', f'<td class="l">{_e(r["group"])}</td>',
+                 f'<td class="l">{_e(r["state"])}</td>']  # fmt: skip
+        if r["state"] != "done":
+            cells.append(f'<td class="l" colspan="10">{_e(r["message"])}</td>')
+        else:
+            cells += [f"<td>{fmt(k, r[f'lv_{k}'], False)}</td>" for k in METRICS]
+            cells += ["<td>-</td>" if r[f"fr_{k}"] is None else f"<td>{r[f'fr_{k}']:.3f}</td>" for k in FR_METRICS]
+        cells += [f"<td>{fmt(k, r[f'paper_{k}'], False)}</td>" for k in FR_METRICS]
+        cells += ["<td>-</td>" if r[f"paper_fr_{k}"] is None else f"<td>{r[f'paper_fr_{k}']:.3f}</td>"
+                  for k in ("sv_ml", "sw_j")]  # fmt: skip
+        body.append(f'<tr class="{_e(r["state"])}">{"".join(cells)}</tr>')
+    return f"<table><tr>{h}</tr>{''.join(body)}</table>"
+
+
+def _rv_table(rows: list[dict]) -> str:
+    h = "".join(f"<th>{c}</th>" for c in ("variant", "EDV [mL]", "ESV [mL]", "SV [mL]", "EF", "SW [J]", "peak p [mmHg]"))
+    body = "".join(
+        f'<tr><td class="l">{_e(r["label"])}</td>' + "".join(f"<td>{fmt(k, r[f'rv_{k}'], False)}</td>" for k in METRICS)
+        + "</tr>" for r in rows if r["state"] == "done"
+    )  # fmt: skip
+    return f"<table><tr>{h}</tr>{body}</table>"
+
+
+def _provenance_table(study: Study, results: dict[str, VariantResult]) -> str:
+    head = ("variant", "hash", "mesh hash", "dofs", "P", "quad.", "dt active/passive [s]", "Newton rtol / max it.",
+            "linear solver", "MPI ranks", "cycles", "periodicity error", "s / cycle", "wall time [s]", "version")
+    body = []
+    for n, r in results.items():
+        c = r.variant.config
+        num, hb = c["numerics"], c["heartbeat"]
+        s, rec = r.summary or {}, r.record or {}
+        prov = s.get("provenance", {})
+        spc = s.get("seconds_per_cycle") or []
+        err = (s.get("periodicity_errors") or [None])[-1]
+        cells = [r.variant.label, r.variant.hash, prov.get("mesh_hash") or "-", s.get("dofs", "-"), num["degree"],
+                 num["quadrature_degree"], f"{hb['dt_active']:g} / {hb['dt_passive']:g}",
+                 f"{num['rtol']:g} / {num['max_iterations']}", num["linear_solver"], prov.get("mpi_size", "-"),
+                 s.get("cycles", "-"), "-" if err is None else f"{err:.2e}",
+                 f"{np.mean(spc):.1f}" if spc else "-",
+                 "-" if rec.get("wall_seconds") is None else f"{rec['wall_seconds']:.0f}",
+                 prov.get("heartpatch_version", "-")]  # fmt: skip
+        body.append("<tr>" + "".join(f'<td class="{"l" if i in (0, 1, 2) else ""}">{_e(x)}</td>'
+                                     for i, x in enumerate(cells)) + "</tr>")  # fmt: skip
+    return "<table><tr>" + "".join(f"<th>{_e(h)}</th>" for h in head) + "</tr>" + "".join(body) + "</table>"
+
+
+def _findings_table(model: list[Finding], paper: list[Finding] | None) -> str:
+    rows = []
+    for i, f in enumerate(model):
+        p = paper[i] if paper else None
+        rows.append(f'<tr><td class="l">{_e(f.statement)}</td><td class="l">{_verdict(f)}</td>'
+                    f'<td class="l">{_verdict(p)}</td></tr>')  # fmt: skip
+    return ('<table><tr><th class="l">finding (SPEC 10)</th><th class="l">this study</th>'
+            '<th class="l">paper, Table 3 (same check)</th></tr>' + "".join(rows) + "</table>")  # fmt: skip
+
+
+def build_report(out: str | Path) -> Path:
+    """Rebuild ``metrics.csv``, ``findings.json``, ``figures/`` and ``report.html`` of a study directory.
+
+    Reads only what the runner wrote (``study.json``, ``variants/<name>/``); computes nothing but tables and
+    pictures, so it can be rerun at any time, e.g. while a study is still running.
+    """
+    out = Path(out)
+    study = read_study_json(out)
+    results = collect_results(out, study)
+    fig_dir = out / "figures"
+    rows = metrics_rows(study, results)
+    write_csv(rows, out / "metrics.csv")
+    values, paper = model_values(results), paper_values(study)
+    findings = check_findings(study, values)
+    findings_paper = check_findings(study, paper) if paper else None
+    atomic_write_json(out / "findings.json", {
+        "pump_metrics": list(PUMP_METRICS),
+        "model": [f.__dict__ for f in findings],
+        "paper": None if findings_paper is None else [f.__dict__ for f in findings_paper],
+    })  # fmt: skip
+    pv = plot_pv_groups(study, results, fig_dir)
+    act = plot_metrics_vs_activation(study, values, fig_dir / "metrics_vs_activation.png")
+    rec = plot_recovery_vs_activation(study, values, fig_dir / "recovery_vs_activation.png", paper or None)
+    try:
+        stretch, notes = render_fiber_stretch(study, results, fig_dir)
+    except Exception as exc:  # a broken offscreen renderer must not take the report down
+        stretch, notes = {}, [f"fiber-stretch rendering failed: {type(exc).__name__}: {exc}"]
+    run = read_run_json(out) or {}
+    counts = {s: sum(r.state == s for r in results.values()) for s in ("done", "failed", "outdated", "missing")}
+    total = sum((r.record or {}).get("wall_seconds") or 0.0 for r in results.values() if r.state == "done")
+    parts = [
+        f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{_e(study.name)} study</title>"
+        f"<style>{_CSS}</style></head><body>",
+        f"<h1>{_e(study.title or study.name)}</h1>",
+        f"<p>Study <b>{_e(study.name)}</b> ({_e(study.source)})" + (f", preset <b>{_e(study.preset)}</b>" if study.preset else "")
+        + f"; heartpatch {_e(heartpatch.__version__)}; report built {_dt.datetime.now().isoformat(timespec='seconds')}.<br>"
+        + ", ".join(f"{v} {k}" for k, v in counts.items() if v)
+        + f"; variant wall time {total:.0f} s in total"
+        + (f", last run {run['wall_seconds']:.0f} s with {run.get('jobs')} jobs x {run.get('ranks_per_job')} ranks"
+           if run.get("wall_seconds") else "") + ".</p>",
+        f"<p>{_e(study.description)}</p>" if study.description else "",
+        "<h2>The paper's findings</h2>",
+        "<p class='small'>Pump function = LV stroke volume and stroke work (both must agree); the same check is "
+        "applied to the paper's Table 3 (its EDV derived as SV / EF). The geometry is not the paper's patient: "
+        "absolute values differ, the findings are what should carry over.</p>",
+        _findings_table(findings, findings_paper),
+        "<h2>Metrics (LV) and fractional recovery</h2>",
+        "<p class='small'>FR = (X - X<sub>f</sub>) / (X<sub>h</sub> - X<sub>f</sub>) against each variant's "
+        f"reference f and the healthy case h = {_e(study.healthy)} (SPEC 9). Full table: "
+        "<a href='metrics.csv'>metrics.csv</a>.</p>",
+        _metrics_table(rows),
+        "<h3>RV</h3>",
+        _rv_table(rows),
+        "<h2>Pressure-volume loops</h2>",
+        *[_img(p, out, study.groups.get(g, g)) for g, p in pv.items()],
+        "<h2>Function and recovery against activation</h2>",
+        _img(act, out, "LV metrics against patch activation"),
+        _img(rec, out, "fractional recovery against patch activation (this model; the paper's Table 3)"),
+        f"<h2>Fiber stretch at t = {study.fiber_stretch_time:g} T</h2>",
+        *[_img(p, out, study.variants[n].label) for n, p in stretch.items()],
+        "".join(f"<p class='small'>{_e(x)}</p>" for x in notes),
+        "<h2>Provenance</h2>",
+        _provenance_table(study, results),
+        "<h2>Configuration</h2>",
+        "<p class='small'>Resolved case of every variant: <code>study.json</code>; the study file as run"
+        + (f" (with preset {_e(study.preset)} applied to every variant)" if study.preset else "") + ":</p>",
+        f"<pre>{_e(study.text)}</pre>",
+        "</body></html>",
+    ]
+    return atomic_write_text(out / "report.html", "\n".join(parts))
+
+
+def rebuild_and_summarise(out: str | Path, console) -> Path:
+    """Rebuild the report of ``out`` (:func:`build_report`) and print the variant counts and the findings."""
+    path = build_report(out)
+    st = read_study_json(out)
+    results = collect_results(out, st)
+    counts = {s: sum(r.state == s for r in results.values()) for s in ("done", "failed", "outdated", "missing")}
+    console.print(f"study [bold]{st.name}[/]: " + ", ".join(f"{v} {k}" for k, v in counts.items() if v))
+    paper = paper_values(st)
+    print_findings(check_findings(st, model_values(results)), console, check_findings(st, paper) if paper else None)
+    console.print(f"report: {path}")
+    return path
+
+
+def print_findings(findings: list[Finding], console, paper: list[Finding] | None = None) -> None:
+    """One line per finding on the console: holds / does not hold, with the numbers (and the paper's verdict)."""
+    style = {True: "green", False: "red", None: "dim"}
+    for i, f in enumerate(findings):
+        p = f" [dim](paper: {paper[i].verdict})[/]" if paper else ""
+        console.print(f"[{style[f.holds]}]{f.verdict:>13}[/]  {f.statement}{p}\n               [dim]{f.detail}[/]")
+
