@@ -17,7 +17,6 @@ figures say so.
 from __future__ import annotations
 
 import argparse
-import json
 import subprocess
 import sys
 import tempfile
@@ -27,16 +26,18 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _common  # noqa: E402
 
+from heartpatch.study import read_run_json, variant_run  # noqa: E402
+
 
 def summarise(out: Path) -> dict:
     """Per-variant figures from a finished study directory (its run.json and each variant's metrics.json)."""
-    run = json.loads((out / "run.json").read_text())
+    run = read_run_json(out)
     rows = {}
     for name, v in run["variants"].items():
         row = {"state": v["state"], "seconds": v["seconds"]}
-        metrics = out / "variants" / name / "metrics.json"
-        if metrics.is_file():
-            m = json.loads(metrics.read_text())
+        rd = variant_run(out, name)
+        if rd.has_metrics():
+            m = rd.read_metrics()
             row.update(cycles=m.get("cycles"), periodicity_error=(m.get("periodicity_errors") or [None])[-1],
                        dofs=m.get("dofs"), lv_sv_ml=m["metrics"]["LV"]["sv_ml"],
                        seconds_per_cycle=m.get("seconds_per_cycle"))  # fmt: skip
@@ -57,7 +58,7 @@ def main() -> None:
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         out = args.out or Path(tmp) / "study"
-        if not (out / "run.json").is_file():
+        if read_run_json(out) is None:
             cmd = [str(Path(sys.executable).with_name("heartpatch")), "study", "paper", "--jobs", str(args.jobs),
                    "--out", str(out), "--no-report"]  # fmt: skip
             if args.preset != "default":
