@@ -20,7 +20,9 @@ from heartpatch.report import (
     fractional_recoveries,
     paper_values,
 )
-from heartpatch.study import RECORD, VARIANTS_DIR, load_study, parse_study, write_study_json
+from heartpatch.study import RECORD, VARIANTS_DIR, load_study, parse_study, variant_run, write_study_json
+from heartpatch.study.store import record_failure, variants_path
+from heartpatch.units import ML_TO_MM3, MMHG_TO_KPA
 
 
 @pytest.fixture(scope="module")
@@ -183,8 +185,8 @@ def _loop(edv, esv, peak, n=200):
 
 
 def _write_variant(out, v, lv):
-    d = out / VARIANTS_DIR / v.name
-    (d / "fields").mkdir(parents=True)
+    rd = variant_run(out, v.name)
+    rd.create()
     edv, esv, peak = lv
     V, p = _loop(edv, esv, peak)
     sw = np.pi / 4 * (edv - esv) * peak * 0.133322 * 1e-3  # mL mmHg -> J
@@ -193,13 +195,11 @@ def _write_variant(out, v, lv):
     summary = {"name": v.name, "metrics": {"LV": lvm, "RV": rvm}, "cycles": 3, "periodicity_errors": [0.1, 0.01, 5e-4],
                "periodic": True, "seconds_per_cycle": [10.0, 9.0, 9.5], "steps_last_cycle": len(V) - 1, "dofs": 2007,
                "provenance": {"heartpatch_version": "0.1.0", "mesh_hash": "abc123", "mpi_size": 1}}  # fmt: skip
-    (d / "metrics.json").write_text(json.dumps(summary))
-    t = np.linspace(0.0, 1.0, len(V))
-    cols = {"t_s": t, "p_LV_mmHg": p, "V_LV_mL": V, "p_RV_mmHg": 0.3 * p, "V_RV_mL": 0.8 * V}
-    rows = [",".join(cols)] + [",".join(f"{c[i]:.8g}" for c in cols.values()) for i in range(len(t))]
-    (d / "traces.csv").write_text("\n".join(rows) + "\n")
-    _write_snapshot(d / "fields" / "cycle02_0.200T.vtu", v.traits.patch is not None)
-    (d / RECORD).write_text(json.dumps({"name": v.name, "hash": v.hash, "case_hash": v.case_hash,
+    rd.write_metrics(summary)
+    p, V = p * MMHG_TO_KPA, V * ML_TO_MM3  # the run directory holds traces in solver units
+    rd.write_traces({"t": np.linspace(0.0, 1.0, len(V)), "p_LV": p, "V_LV": V, "p_RV": 0.3 * p, "V_RV": 0.8 * V})
+    _write_snapshot(rd.snapshot(2, 0.2), v.traits.patch is not None)
+    (rd.path / RECORD).write_text(json.dumps({"name": v.name, "hash": v.hash, "case_hash": v.case_hash,
                                         "wall_seconds": 42.0}))  # fmt: skip
     return lvm
 
@@ -223,11 +223,12 @@ def results_dir(tmp_path):
     write_study_json(study, out)
     lv = {n: _write_variant(out, study.variants[n], LV[n]) for n in LV}
     # a failed variant and a half-written one (no record) that must both be shown as not done
-    (out / VARIANTS_DIR / "half").mkdir()
-    (out / VARIANTS_DIR / "half" / "metrics.json").write_text("{")
-    (out / VARIANTS_DIR / "active_50.failed.json").write_text(json.dumps({"name": "active_50", "hash": "old"}))
-    (out / VARIANTS_DIR / "half.failed.json").write_text(json.dumps(
-        {"name": "half", "hash": study.variants["half"].hash, "message": "SolverError: Newton did not converge"}))
+    half = variant_run(out, "half")
+    half.path.mkdir()
+    half.metrics.write_text("{")
+    record_failure(variants_path(out), "active_50", {"name": "active_50", "hash": "old"})
+    record_failure(variants_path(out), "half",
+                   {"name": "half", "hash": study.variants["half"].hash, "message": "SolverError: Newton did not converge"})
     return out, study, lv
 
 
@@ -274,6 +275,22 @@ def test_report_rebuild_from_results(results_dir):
     assert res.exit_code == 0, res.output
     assert "holds" in res.output
     assert {p: p.stat().st_mtime_ns for p in (out / VARIANTS_DIR).rglob("*")} == before
+
+
+def test_fiber_stretch_uses_the_last_cycle_and_notes_a_missing_snapshot(results_dir):
+    """The picture is drawn from the latest cycle's snapshot; a variant without one is named with the file it lacks."""
+    from heartpatch.report import render_fiber_stretch
+
+    out, study, _ = results_dir
+    results = collect_results(out, study)
+    basic, surface = results["basic"].run, results["surface"].run
+    basic.snapshot(2, 0.2).unlink()
+    basic.snapshot(1, 0.5).write_text("not a snapshot at 0.2 T")
+    surface.snapshot(1, 0.2).write_text("an older cycle: never read")
+    assert surface.last_snapshot(0.2) == surface.snapshot(2, 0.2)
+    pictures, notes = render_fiber_stretch(study, results, out / "figures")
+    assert set(pictures) == {"healthy", "surface"}
+    assert notes == [f"{study.variants['basic'].label}: no field snapshot at t = 0.2 T (fields/cycleNN_0.200T.vtu)"]
 
 
 def test_report_of_a_directory_without_a_study(tmp_path):

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from heartpatch.errors import ConfigError
+from heartpatch.rundir import RunDirectory
 from heartpatch.study import (
     RECORD,
     VARIANTS_DIR,
@@ -25,6 +26,7 @@ from heartpatch.study import (
     parse_study,
     plan_study,
     run_study,
+    variant_run,
     work_dir,
 )
 
@@ -264,14 +266,14 @@ def test_half_written_and_stale_variant_dirs_are_not_results(tmp_path):
     s = study_of(SMALL)
     vdir = tmp_path / VARIANTS_DIR
     (vdir / "healthy").mkdir(parents=True)
-    (vdir / "healthy" / "metrics.json").write_text("{}")  # no record: e.g. copied by hand, or half-written
+    variant_run(tmp_path, "healthy").metrics.write_text("{}")  # no record: e.g. copied by hand, or half-written
     assert finished_record(tmp_path, "healthy") is None
     (vdir / "fibrotic").mkdir()
-    (vdir / "fibrotic" / "metrics.json").write_text("{}")
+    variant_run(tmp_path, "fibrotic").metrics.write_text("{}")
     (vdir / "fibrotic" / RECORD).write_text(json.dumps({"name": "fibrotic", "hash": "0" * 16, "case_hash": "x"}))
     work = work_dir(tmp_path, s.variants["basic"])
     work.mkdir()
-    (work / "checkpoint.npz").write_bytes(b"")
+    RunDirectory(work).checkpoint.write_bytes(b"")
     assert plan_study(s, tmp_path) == {"healthy": "run", "fibrotic": "run", "basic": "resume"}
     (vdir / "fibrotic" / RECORD).write_text(json.dumps({"name": "fibrotic", "hash": s.variants["fibrotic"].hash}))
     assert plan_study(s, tmp_path)["fibrotic"] == "cached"
@@ -308,11 +310,11 @@ numerics.max_iterations = 1
 
 
 def _lv(out, name):
-    return json.loads((out / VARIANTS_DIR / name / "metrics.json").read_text())["metrics"]["LV"]
+    return variant_run(out, name).read_metrics()["metrics"]["LV"]
 
 
 def _mtime(out, name):
-    return (out / VARIANTS_DIR / name / "metrics.json").stat().st_mtime_ns
+    return variant_run(out, name).metrics.stat().st_mtime_ns
 
 
 @pytest.fixture(scope="module")
@@ -404,15 +406,15 @@ def test_more_cycles_resume_from_the_checkpoint(tiny):
     out, _, _ = tiny
     two = study_of(TINY.replace("max_cycles = 1", "max_cycles = 2"))
     assert plan_study(two, out)["healthy"] == "resume"
-    old = np.genfromtxt(out / VARIANTS_DIR / "healthy" / "traces.csv", delimiter=",", names=True)
+    old = variant_run(out, "healthy").read_traces()
     states = run_study(two, out, only=["healthy"])
     assert states["healthy"].state == "done"
-    summary = json.loads((out / VARIANTS_DIR / "healthy" / "metrics.json").read_text())
+    summary = variant_run(out, "healthy").read_metrics()
     assert summary["cycles"] == 2
-    new = np.genfromtxt(out / VARIANTS_DIR / "healthy" / "traces.csv", delimiter=",", names=True)
-    n = len(old)
-    assert len(new) > n
-    for col in ("t_s", "p_LV_mmHg", "V_LV_mL"):  # cycle 1 is the cached one, not a recomputation
+    new = variant_run(out, "healthy").read_traces()
+    n = len(old["t"])
+    assert len(new["t"]) > n
+    for col in ("t", "p_LV", "V_LV"):  # cycle 1 is the cached one, not a recomputation
         np.testing.assert_array_equal(new[col][:n], old[col])
     assert len(summary["seconds_per_cycle"]) == 2
 
@@ -457,12 +459,11 @@ def test_a_variant_starts_from_the_final_state_of_its_start(tmp_path):
     assert states["healthy"].state == "done" and states["fibrotic"].state == "done"
     assert states["broken"].state == "failed" and states["after_broken"].state == "failed"
     assert "its start state, variant 'broken', failed" in states["after_broken"].message
-    h = np.genfromtxt(out / VARIANTS_DIR / "healthy" / "traces.csv", delimiter=",", names=True)
-    f = np.genfromtxt(out / VARIANTS_DIR / "fibrotic" / "traces.csv", delimiter=",", names=True)
-    assert f["t_s"][0] == 0.0
-    for col in ("V_LV_mL", "V_RV_mL", "p_LV_mmHg", "p_ar_sys_mmHg", "blood_volume_mL"):
+    h, f = variant_run(out, "healthy").read_traces(), variant_run(out, "fibrotic").read_traces()
+    assert f["t"][0] == 0.0
+    for col in ("V_LV", "V_RV", "p_LV", "p_ar_sys", "blood_volume"):
         assert f[col][0] == pytest.approx(h[col][-1], rel=1e-9), col
-    assert not np.allclose(h["V_LV_mL"][-1], h["V_LV_mL"][0])  # (the healthy run moved: a real state handed on)
+    assert not np.allclose(h["V_LV"][-1], h["V_LV"][0])  # (the healthy run moved: a real state handed on)
     assert finished_record(out, "fibrotic")["hash"] == s.variants["fibrotic"].hash
 
 
