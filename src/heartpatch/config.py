@@ -195,7 +195,71 @@ class HeartbeatConfig(Section):
         return self
 
 
-from heartpatch.tissue import InfarctSpec, PatchSpec  # noqa: E402  (the [infarct] / [patch] schemas)
+class InfarctSpec(Section):
+    """``[infarct]``: the fibrotic region (SPEC 4). Lengths in mm.
+
+    ``centre`` is a point on the LV free-wall epicardium (default: the mesh's mid-ventricular anterolateral
+    free-wall landmark ``lv_free_wall_mid``). ``distance`` = "geodesic" measures d along the epicardium
+    (the region is the wall under a geodesic disc), "euclidean" as the straight-line distance to the
+    transmural segment through the centre.
+    """
+
+    centre: tuple[float, float, float] | None = None
+    core_radius: float = Field(15.0, gt=0.0, le=100.0, description="mm, fully fibrotic core")
+    border_radius: float = Field(30.0, gt=0.0, le=150.0, description="mm, outer radius of the border zone")
+    kappa: float = Field(10.7, gt=0.0, le=1000.0, description="fibrotic scaling of every b_ab")
+    k_f: float = Field(1.24, ge=0.0, le=1000.0, description="extra fibrotic scaling of b_ff")
+    distance: Literal["geodesic", "euclidean"] = "geodesic"
+
+    @model_validator(mode="after")
+    def _border_outside_core(self):
+        if self.border_radius <= self.core_radius:
+            raise ValueError(
+                f"infarct.border_radius = {self.border_radius} mm must exceed infarct.core_radius = "
+                f"{self.core_radius} mm (the border zone lies between them)"
+            )
+        return self
+
+
+class PatchSpec(Section):
+    """``[patch]``: a tissue-engineered patch (SPEC 5).
+
+    ``activation`` multiplies the healthy alpha(t) in patch tissue (0.1 = 10 %); ``stiffness`` multiplies the
+    S_v coefficients b_ab of native myocardium. ``fibers`` (transmural patches only; default
+    "circumferential") is "native", "circumferential" (e_c) or "longitudinal" (e_l); a surface patch follows
+    the local epicardial fibre direction. ``thickness`` (at the centre) and ``radius`` (along the epicardium)
+    shape a surface patch's lens, ``layers`` its elements through the thickness.
+    """
+
+    kind: Literal["transmural", "surface"] = "transmural"
+    activation: float = Field(0.1, ge=0.0, le=10.0, description="multiplier of the healthy alpha(t)")
+    stiffness: float = Field(1.0, gt=0.0, le=100.0, description="multiplier of the native b_ab")
+    fibers: Literal["native", "circumferential", "longitudinal"] | None = None
+    thickness: float = Field(2.0, gt=0.0, le=20.0, description="mm, surface patch thickness at its centre")
+    radius: float = Field(30.0, gt=0.0, le=150.0, description="mm, surface patch radius along the epicardium")
+    layers: int = Field(2, ge=1, le=8, description="element layers of a surface patch")
+
+    @model_validator(mode="after")
+    def _fields_of_kind(self):
+        given = self.model_fields_set
+        if self.kind == "surface" and self.fibers is not None:
+            raise ValueError(
+                "patch.fibers applies to transmural patches only; a surface patch follows the local "
+                "epicardial fibre direction (remove patch.fibers)"
+            )
+        if self.kind == "transmural" and given & {"thickness", "radius", "layers"}:
+            raise ValueError(
+                f"patch.{sorted(given & {'thickness', 'radius', 'layers'})[0]} applies to surface patches only "
+                "(a transmural patch fills the infarct region)"
+            )
+        return self
+
+    @property
+    def fiber_orientation(self) -> str:
+        """"native", "circumferential" or "longitudinal" (transmural), "epicardial" (surface)."""
+        if self.kind == "surface":
+            return "epicardial"
+        return self.fibers or "circumferential"
 
 
 class InfarctConfig(InfarctSpec):

@@ -46,7 +46,7 @@ from heartpatch.geometry import check_tetrahedra
 if TYPE_CHECKING:
     from heartpatch.geometry import Geometry
     from heartpatch.microstructure import Microstructure
-    from heartpatch.tissue import InfarctSpec
+    from heartpatch.config import InfarctSpec
 
 MYOCARDIUM = 1
 """Cell tag of native myocardium (``heartpatch.geometry`` convention)."""
