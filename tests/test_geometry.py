@@ -22,6 +22,8 @@ from scipy.integrate import quad
 
 from _meshes import BOX, gmsh_box
 from heartpatch import geometry as geo
+from heartpatch import meshkit
+from heartpatch.geometry import idealized
 from heartpatch.errors import ConfigError, MeshError, MissingTagError
 
 # ---------------------------------------------------------------------------------------------- helpers
@@ -39,7 +41,7 @@ def global_triangles(g: geo.Geometry, *names: str) -> np.ndarray:
 
 
 def area(tris: np.ndarray) -> float:
-    return float(np.linalg.norm(geo.triangle_normals(tris), axis=1).sum())
+    return float(np.linalg.norm(meshkit.triangle_area_normals(tris), axis=1).sum())
 
 
 def ray_hits(tris: np.ndarray, origin, direction) -> np.ndarray:
@@ -69,7 +71,8 @@ def cavity_volume_ufl(g: geo.Geometry, name: str) -> float:
 
 
 def normal_integral(g: geo.Geometry, name: str) -> np.ndarray:
-    return np.asarray(g.mesh.comm.allreduce(geo.triangle_normals(geo.surface_triangles(g, name)).sum(0), op=MPI.SUM))
+    vector_area = meshkit.triangle_area_normals(geo.surface_triangles(g, name)).sum(0)
+    return np.asarray(g.mesh.comm.allreduce(vector_area, op=MPI.SUM))
 
 
 # ---------------------------------------------------------------------------------------------- fixtures
@@ -144,11 +147,12 @@ def test_parameters_defaults_and_errors():
 
 def test_tetrahedron_quality_of_regular_and_flat_tetrahedra():
     X = np.array([[1, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1], [0.5, 0.5, 0.0]], float)
-    vol, q = geo.tetrahedron_quality(X, np.array([[0, 1, 2, 3], [0, 1, 2, 4]]))
+    T = np.array([[0, 1, 2, 3], [0, 1, 2, 4]])
+    vol, q = meshkit.signed_volumes(X, T), meshkit.radius_ratio(X, T)
     assert abs(vol[0]) == pytest.approx(8.0 / 3.0)  # edge 2 sqrt(2): V = a^3 / (6 sqrt 2)
     assert q[0] == pytest.approx(1.0)
     flat = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 1e-12]], float)
-    assert geo.tetrahedron_quality(flat, np.array([[0, 1, 2, 3]]))[1][0] < 1e-6
+    assert meshkit.radius_ratio(flat, np.array([[0, 1, 2, 3]]))[0] < 1e-6
 
 
 # ---------------------------------------------------------------------------------------------- LV analytic
@@ -160,7 +164,7 @@ def test_lv_tags_and_base_plane(lv):
         assert lv.facet_count(name) > 0
     base = global_triangles(lv, "BASE")
     assert np.abs(base[:, :, 2]).max() < 1e-9
-    n = geo.triangle_normals(base)
+    n = meshkit.triangle_area_normals(base)
     assert np.all(n[:, 2] > 0) and np.allclose(n[:, :2], 0, atol=1e-9)  # outward = +z
 
 
@@ -177,9 +181,9 @@ def test_lv_surface_areas_match_truncated_spheroids(lv):
 
 def test_lv_shell_and_cavity_volumes(lv):
     p = geo.LVParameters()
-    X, T = geo.gather_tetrahedra(lv.mesh)
+    X, T = meshkit.gather_points_and_cells(lv.mesh, root=0)
     if lv.mesh.comm.rank == 0:
-        shell = np.abs(geo.tetrahedron_quality(X, T)[0]).sum()
+        shell = np.abs(meshkit.signed_volumes(X, T)).sum()
         exact = p.lv_epi().truncated_volume(p.base) - p.lv_endo().truncated_volume(p.base)
         assert shell == pytest.approx(exact, rel=0.015)
     cavity = cavity_volume_ufl(lv, "LV_ENDO")
@@ -292,7 +296,7 @@ def test_cache_hit_is_used_and_atomic(biv, cache_root, monkeypatch):
     def no_meshing(*args, **kwargs):
         raise AssertionError("the cached mesh should have been read")
 
-    monkeypatch.setattr(geo, "_mesh_with_gmsh", no_meshing)
+    monkeypatch.setattr(idealized, "_mesh_with_gmsh", no_meshing)
     again = geo.biv_ellipsoid(resolution="coarse", cache_dir=cache_root)
     assert again.mesh_hash == biv.mesh_hash
     assert again.mesh.topology.index_map(0).size_global == biv.mesh.topology.index_map(0).size_global
@@ -455,7 +459,7 @@ g = geo.biv_ellipsoid(resolution="coarse", cache_dir=False)
 counts = {n: g.facet_count(n) for n in g.markers}
 cells = g.mesh.topology.index_map(3).size_global
 local = g.mesh.topology.index_map(3).size_local
-lv = geo._cavity_volume(g, "LV_ENDO")
+lv = geo.cavity_volume(g, "LV_ENDO")
 if MPI.COMM_WORLD.rank == 0:
     print("RESULT", cells, counts, MPI.COMM_WORLD.size, local < cells, round(lv, 6))
 """
@@ -473,5 +477,5 @@ def test_parallel_biv_has_the_same_global_mesh(biv):
     line = next(ln for ln in run.stdout.splitlines() if ln.startswith("RESULT"))
     counts = {n: biv.facet_count(n) for n in biv.markers}
     cells = biv.mesh.topology.index_map(3).size_global
-    lv = round(geo._cavity_volume(biv, "LV_ENDO"), 6)
+    lv = round(geo.cavity_volume(biv, "LV_ENDO"), 6)
     assert line == f"RESULT {cells} {counts} 2 True {lv}"

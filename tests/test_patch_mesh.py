@@ -19,6 +19,7 @@ import dolfinx
 from mpi4py import MPI
 
 from heartpatch import geometry as G
+from heartpatch import meshkit as mk
 from heartpatch import patch_mesh as pm
 from heartpatch import tissue as T
 from heartpatch.errors import ConfigError
@@ -178,7 +179,7 @@ def test_thinning_keeps_topology_tags_and_validity(lv, thinned):
     assert thinned.mesh_hash != lv.mesh_hash and thinned.parameters["thinning"]["fraction"] == 0.378
     report = G.check_tetrahedra(b.points, b.cells)
     assert report.valid and report.num_components == 1
-    q0 = G.tetrahedron_quality(a.points, a.cells)[1].min()
+    q0 = mk.radius_ratio(a.points, a.cells).min()
     assert report.quality_min > 0.15 and report.quality_min > 0.5 * q0
     # the dolfinx tags follow the moved mesh: EPI and BASE are fixed, the LV endocardium grows
     assert np.isclose(assemble_area(thinned, "EPI"), assemble_area(lv, "EPI"), rtol=1e-12)
@@ -246,9 +247,9 @@ def test_surface_patch_is_one_valid_conforming_body(lv, patched):
     assert np.array_equal(b.cell_values[~layer], np.full((~layer).sum(), pm.MYOCARDIUM))
     report = G.check_tetrahedra(b.points, b.cells)
     assert report.valid and report.num_components == 1  # bonded: the layer shares the epicardial nodes
-    quality = G.tetrahedron_quality(b.points, b.cells)[1]
+    quality = mk.radius_ratio(b.points, b.cells)
     assert quality[layer].min() > 0.03  # thin layer (<= 2 mm over ~6 mm triangles); rim collapsed, not cut
-    assert np.isclose(quality[~layer].min(), G.tetrahedron_quality(a.points, a.cells)[1].min())
+    assert np.isclose(quality[~layer].min(), mk.radius_ratio(a.points, a.cells).min())
     # the layer's nodes: the shared epicardial ones plus new ones above them, at most `thickness` away
     epi = pm.myocardial_epicardium(b, patched.markers)
     nodes = np.unique(b.cells[layer])
@@ -313,7 +314,7 @@ def test_surface_patch_on_the_biv(biv):
     b = pm.gather_mesh(p)
     report = G.check_tetrahedra(b.points, b.cells)
     assert report.valid and report.num_components == 1
-    assert G.tetrahedron_quality(b.points, b.cells)[1][b.cell_values == pm.PATCH].min() > 0.02
+    assert mk.radius_ratio(b.points, b.cells)[b.cell_values == pm.PATCH].min() > 0.02
     assert facet_counts(pm.gather_mesh(biv))[biv.markers["RV_ENDO"]] == facet_counts(b)[biv.markers["RV_ENDO"]]
 
 

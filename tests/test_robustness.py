@@ -276,7 +276,7 @@ BAD_CASES = {
 @pytest.mark.parametrize("name", list(BAD_CASES))
 def test_bad_case_gets_one_clear_message(name, tmp_path, monkeypatch):
     """Each malformed case: a ConfigError (exit code 2) whose message names the field and the allowed values."""
-    import heartpatch.geometry as geo
+    import heartpatch.geometry.idealized as geo
 
     monkeypatch.setattr(geo, "_generated_geometry", lambda *a, **k: pytest.fail("validation built a mesh"))
     text, expected = BAD_CASES[name]
@@ -307,7 +307,7 @@ def test_inflation_targets_are_validated(tmp_path):
 
 
 def test_a_valid_case_is_summarized_without_meshing(tmp_path, monkeypatch):
-    import heartpatch.geometry as geo
+    import heartpatch.geometry.idealized as geo
     from heartpatch.geometry import BiVParameters, geometry_hash
 
     monkeypatch.setattr(geo, "_generated_geometry", lambda *a, **k: pytest.fail("check built a mesh"))

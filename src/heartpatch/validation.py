@@ -349,7 +349,7 @@ def _on_lv_epicardium(params, centre, what: str) -> tuple[float, float]:
 def _default_centre(params) -> np.ndarray:
     from heartpatch import geometry as g
 
-    marks = g._biv_landmarks(params) if params.kind == "biv" else g._lv_landmarks(params)
+    marks = g.biv_landmarks(params) if params.kind == "biv" else g.lv_landmarks(params)
     return np.asarray(marks["lv_free_wall_mid"], dtype=float)
 
 

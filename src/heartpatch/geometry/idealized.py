@@ -1,0 +1,299 @@
+"""The idealized hearts (SPEC 1): biventricular and LV ellipsoid meshes generated with gmsh, and landmarks.
+
+The idealized BiV is built from four truncated ellipsoids with gmsh/OpenCASCADE:
+
+    RV cavity  = E_rv_endo \\ E_lv_epi                      (so the septum is LV wall)
+    myocardium = (E_lv_epi U E_rv_epi) \\ (E_lv_endo U RV cavity),  kept for z < 0.
+
+Generated meshes are cached by a content hash of (kind, parameters, resolution)
+(:func:`heartpatch.geometry.model.geometry_hash`, :mod:`heartpatch.geometry.cache`).
+"""
+
+from __future__ import annotations
+
+import heartpatch  # noqa: F401  (orders MPI before petsc4py/dolfinx)
+
+import contextlib
+import math
+from pathlib import Path
+
+import dolfinx.io.gmsh
+import numpy as np
+from mpi4py import MPI
+
+from heartpatch.errors import ConfigError, HeartpatchError, MeshError
+from heartpatch.geometry import cache
+from heartpatch.geometry.io import cell_partitioner, gmsh_session, name_mesh_and_tags, raise_on_all_ranks
+from heartpatch.geometry.model import (
+    CELL_MARKERS, MARKERS, BiVParameters, Ellipsoid, Geometry, LVParameters, check_resolution, geometry_hash,
+    mesh_size,
+)
+
+_PLANE_TOL = 1e-5  # mm: a sampled surface lies in the base plane when all its points are this close
+_ELLIPSOID_TOL = 1e-5  # a sampled surface lies on an ellipsoid when |normalized radius - 1| is below this
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Generation with gmsh (rank 0), distribution with dolfinx
+# ----------------------------------------------------------------------------------------------------------
+
+
+def biv_ellipsoid(
+    params: BiVParameters | None = None,
+    resolution: str = "default",
+    comm: MPI.Comm = MPI.COMM_WORLD,
+    cache_dir: str | Path | None | bool = None,
+) -> Geometry:
+    """The idealized biventricular heart (SPEC 1), meshed with tetrahedra and tagged.
+
+    Parameters
+    ----------
+    params : BiVParameters, optional
+        Ellipsoid semi-axes etc. in mm (default: :class:`BiVParameters`).
+    resolution : {"coarse", "default", "fine"}
+        Mesh size as a fraction of the LV wall (:data:`MESH_SIZE_FACTOR`).
+    comm : MPI communicator
+        The mesh is generated on rank 0 and distributed over ``comm``.
+    cache_dir : path, optional
+        Root of the mesh cache (default ``$HEARTPATCH_CACHE/meshes`` or ``~/.cache/heartpatch/meshes``);
+        ``False`` disables caching.
+    """
+    params = params if params is not None else BiVParameters()
+    params.validate()
+    check_resolution(resolution)
+    return _generated_geometry(params, resolution, comm, cache_dir)
+
+
+def lv_ellipsoid(
+    params: LVParameters | None = None,
+    resolution: str = "default",
+    comm: MPI.Comm = MPI.COMM_WORLD,
+    cache_dir: str | Path | None | bool = None,
+) -> Geometry:
+    """A truncated ellipsoidal LV (tags LV_ENDO, EPI, BASE); see :func:`biv_ellipsoid` for the arguments."""
+    params = params if params is not None else LVParameters()
+    params.validate()
+    check_resolution(resolution)
+    return _generated_geometry(params, resolution, comm, cache_dir)
+
+
+def _generated_geometry(params, resolution: str, comm: MPI.Comm, cache_dir) -> Geometry:
+    """Read the mesh from the cache, or generate it and store it there atomically."""
+    key = geometry_hash(params.kind, params, resolution)
+    return cache.cached_geometry(key, comm, cache_dir, lambda: _mesh_with_gmsh(params, resolution, comm, key))
+
+
+def _mesh_with_gmsh(params, resolution: str, comm: MPI.Comm, key: str) -> Geometry:
+    """Build and mesh the model on rank 0, distribute it, and wrap it as a Geometry."""
+    import gmsh
+
+    h = mesh_size(params, resolution)
+    build = {"biv": _build_biv, "lv": _build_lv}[params.kind]
+    session = gmsh_session(f"heartpatch-{params.kind}") if comm.rank == 0 else contextlib.nullcontext()
+    with session:
+        error = None
+        if comm.rank == 0:
+            try:
+                build(params)
+                _generate(h)
+            except HeartpatchError as exc:
+                error = (type(exc).__name__, str(exc))
+            except Exception as exc:  # gmsh raises plain Exceptions
+                error = ("MeshError", f"gmsh failed to mesh the {params.kind} geometry: {exc}")
+        raise_on_all_ranks(comm, error)
+        data = dolfinx.io.gmsh.model_to_mesh(gmsh.model, comm, 0, gdim=3, partitioner=cell_partitioner())
+    mesh, facet_tags, cell_tags = data.mesh, data.facet_tags, data.cell_tags
+    name_mesh_and_tags(mesh, facet_tags, cell_tags)
+    markers = {n: v for n, v in MARKERS.items() if n in data.physical_groups}
+    parameters = params.to_dict() | {"resolution": resolution, "mesh_size": h}
+    landmarks = biv_landmarks(params) if params.kind == "biv" else lv_landmarks(params)
+    return Geometry(mesh, facet_tags, cell_tags, markers, params.kind, parameters, key, landmarks)
+
+
+def _add_ellipsoid(e: Ellipsoid) -> int:
+    """An OCC solid for the ellipsoid ``e``: a unit sphere scaled by the semi-axes and shifted by y0."""
+    import gmsh
+
+    occ = gmsh.model.occ
+    s = occ.addSphere(0.0, 0.0, 0.0, 1.0)
+    occ.dilate([(3, s)], 0.0, 0.0, 0.0, e.a_x, e.a_y, e.c)
+    occ.translate([(3, s)], 0.0, e.y0, 0.0)
+    return s
+
+
+def _keep_below(dimtags, base: float, extent: float):
+    """Intersect the solids with the half-space z < base (a large box)."""
+    import gmsh
+
+    occ = gmsh.model.occ
+    box = occ.addBox(-extent, -extent, base - extent, 2 * extent, 2 * extent, extent)
+    out, _ = occ.intersect(dimtags, [(3, box)])
+    return out
+
+
+def _surface_samples(tag: int, n: int = 9) -> np.ndarray:
+    """Points (k, 3) inside the trimmed surface ``tag``: a parametric grid filtered by ``isInside``."""
+    import gmsh
+
+    lo, hi = gmsh.model.getParametrizationBounds(2, tag)
+    for m in (n, 4 * n):
+        us = np.linspace(lo[0], hi[0], m + 2)[1:-1]
+        vs = np.linspace(lo[1], hi[1], m + 2)[1:-1]
+        uv = [(u, v) for u in us for v in vs if gmsh.model.isInside(2, tag, [u, v], parametric=True)]
+        if len(uv) >= 3:
+            return np.asarray(gmsh.model.getValue(2, tag, np.ravel(uv))).reshape(-1, 3)
+    raise MeshError(f"internal: cannot sample surface {tag} of the gmsh model")
+
+
+def _classify_surfaces(base: float, ellipsoids: dict[str, Ellipsoid], rule) -> dict[str, list[int]]:
+    """Assign every boundary surface of the solid to a tag, by geometry.
+
+    A surface lying in the base plane is BASE; any other surface lies on one of ``ellipsoids`` (found from
+    points sampled inside it) and ``rule(ellipsoid_name, points)`` names its tag.
+    """
+    import gmsh
+
+    groups: dict[str, list[int]] = {}
+    for _, tag in gmsh.model.getEntities(2):
+        pts = _surface_samples(tag)
+        if np.all(np.abs(pts[:, 2] - base) < _PLANE_TOL):
+            name = "BASE"
+        else:
+            residual = {k: float(np.max(np.abs(e.level(pts)))) for k, e in ellipsoids.items()}
+            on = min(residual, key=residual.get)
+            if residual[on] > _ELLIPSOID_TOL:
+                raise MeshError(f"internal: surface {tag} lies on no ellipsoid (residuals {residual})")
+            name = rule(on, pts)
+        groups.setdefault(name, []).append(tag)
+    return groups
+
+
+def _add_physical_groups(groups: dict[str, list[int]], volumes: list[int]) -> None:
+    import gmsh
+
+    for name, value in MARKERS.items():
+        if name in groups:
+            gmsh.model.addPhysicalGroup(2, sorted(groups[name]), value, name=name)
+    gmsh.model.addPhysicalGroup(3, volumes, CELL_MARKERS["MYOCARDIUM"], name="MYOCARDIUM")
+
+
+def _build_biv(p: BiVParameters) -> None:
+    """The BiV solid (SPEC 1): (LV epi U RV epi) minus (LV endo U (RV endo minus LV epi)), z < 0, tagged."""
+    import gmsh
+
+    occ = gmsh.model.occ
+    e = {"lv_endo": p.lv_endo(), "lv_epi": p.lv_epi(), "rv_endo": p.rv_endo(), "rv_epi": p.rv_epi()}
+    solid = {name: _add_ellipsoid(ell) for name, ell in e.items()}
+    rv_cavity, _ = occ.cut([(3, solid["rv_endo"])], [(3, solid["lv_epi"])], removeTool=False)
+    outer, _ = occ.fuse([(3, solid["lv_epi"])], [(3, solid["rv_epi"])])
+    body, _ = occ.cut(outer, [(3, solid["lv_endo"])] + rv_cavity)
+    extent = 2.0 * (p.lv_epi_r_long + p.rv_endo_r_long + p.rv_offset)
+    body = _keep_below(body, p.base, extent)
+    occ.synchronize()
+    volumes = [t for d, t in body if d == 3]
+    if len(volumes) != 1:
+        raise ConfigError(
+            f"biv geometry parameters give {len(volumes)} separate solids instead of one connected heart; "
+            "make the RV ellipsoids overlap the LV epicardium (rv_offset, rv_endo_r_x, rv_endo_r_y)"
+        )
+
+    rv_endo = e["rv_endo"]
+
+    def rule(on: str, pts: np.ndarray) -> str:
+        if on == "lv_endo":
+            return "LV_ENDO"
+        if on == "rv_endo":
+            return "RV_ENDO"
+        if on == "lv_epi":  # the LV epicardium inside the RV endocardium is the RV side of the septum
+            return "RV_ENDO" if np.median(rv_endo.level(pts)) < 0 else "EPI"
+        return "EPI"
+
+    groups = _classify_surfaces(p.base, e, rule)
+    for name in MARKERS:
+        if name not in groups:
+            raise ConfigError(f"biv geometry parameters leave no {name} surface; check the RV ellipsoid")
+    _add_physical_groups(groups, volumes)
+
+
+def _build_lv(p: LVParameters) -> None:
+    """The truncated ellipsoidal LV shell (epi minus endo, z < base), tagged LV_ENDO, EPI, BASE."""
+    import gmsh
+
+    occ = gmsh.model.occ
+    e = {"lv_endo": p.lv_endo(), "lv_epi": p.lv_epi()}
+    solid = {name: _add_ellipsoid(ell) for name, ell in e.items()}
+    body, _ = occ.cut([(3, solid["lv_epi"])], [(3, solid["lv_endo"])])
+    body = _keep_below(body, p.base, 4.0 * p.r_long_epi)
+    occ.synchronize()
+    volumes = [t for d, t in body if d == 3]
+    groups = _classify_surfaces(p.base, e, lambda on, pts: "LV_ENDO" if on == "lv_endo" else "EPI")
+    _add_physical_groups(groups, volumes)
+
+
+def _generate(h: float) -> None:
+    """Tetrahedralize the current gmsh model with edge length ~h (Delaunay, then gmsh + Netgen optimization)."""
+    import gmsh
+
+    for option, value in {
+        "Mesh.MeshSizeMin": 0.5 * h,
+        "Mesh.MeshSizeMax": h,
+        "Mesh.MeshSizeFromCurvature": 0,
+        "Mesh.MeshSizeFromPoints": 0,
+        "Mesh.MeshSizeExtendFromBoundary": 1,
+        "Mesh.Algorithm": 6,  # Frontal-Delaunay surfaces
+        "Mesh.Algorithm3D": 1,  # Delaunay volumes
+        "Mesh.ElementOrder": 1,
+        "Mesh.Optimize": 1,
+        "Mesh.OptimizeNetgen": 1,
+    }.items():
+        gmsh.option.setNumber(option, value)
+    gmsh.model.mesh.generate(3)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Landmarks
+# ----------------------------------------------------------------------------------------------------------
+
+
+def _free_wall_direction(angle_deg: float) -> np.ndarray:
+    """Unit vector in the short-axis plane, from lateral (-y) rotated by ``angle_deg`` towards anterior (+x)."""
+    a = math.radians(angle_deg)
+    return np.array([math.sin(a), -math.cos(a), 0.0])
+
+
+def _lv_axis_landmarks(endo: Ellipsoid, epi: Ellipsoid, base: float, angle_deg: float) -> dict[str, list[float]]:
+    """Landmarks of an LV on the z-axis: apex, base centre, mid-height free-wall points (endo and epi)."""
+    z_mid = 0.5 * (base - epi.c)
+    d = _free_wall_direction(angle_deg)
+    on_epi = d * epi.a_x * epi.section_scale(z_mid) + [0.0, 0.0, z_mid]
+    on_endo = d * endo.a_x * endo.section_scale(z_mid) + [0.0, 0.0, z_mid]
+    return {
+        "apex": [0.0, 0.0, -epi.c],
+        "apex_endo": [0.0, 0.0, -endo.c],
+        "base_centre": [0.0, 0.0, base],
+        "base_centre_lv": [0.0, 0.0, base],
+        "long_axis": [0.0, 0.0, -1.0],
+        "septum_direction": [0.0, 1.0, 0.0],
+        "anterior_direction": [1.0, 0.0, 0.0],
+        "free_wall_direction": d.tolist(),
+        "lv_free_wall_mid": on_epi.tolist(),
+        "lv_free_wall_mid_endo": on_endo.tolist(),
+    }
+
+
+def biv_landmarks(p: BiVParameters) -> dict[str, list[float]]:
+    """LV landmarks plus the centroid of the RV cavity's opening in the base plane."""
+    marks = _lv_axis_landmarks(p.lv_endo(), p.lv_epi(), p.base, p.free_wall_angle_deg)
+    rv, lv_epi = p.rv_endo(), p.lv_epi()
+    x = np.linspace(-rv.a_x, rv.a_x, 241)
+    y = np.linspace(rv.y0 - rv.a_y, rv.y0 + rv.a_y, 241)
+    X, Y = (a.ravel() for a in np.meshgrid(x, y))
+    pts = np.column_stack([X, Y, np.full_like(X, p.base)])
+    inside = (rv.level(pts) < 0) & (lv_epi.level(pts) > 0)
+    marks["base_centre_rv"] = pts[inside].mean(axis=0).tolist()
+    marks["apex_rv"] = [0.0, p.rv_offset, -p.rv_epi().c]
+    return marks
+
+
+def lv_landmarks(p: LVParameters) -> dict[str, list[float]]:
+    return _lv_axis_landmarks(p.lv_endo(), p.lv_epi(), p.base, p.free_wall_angle_deg)

@@ -1,0 +1,352 @@
+"""Heart geometries: the tagged mesh object, the idealized hearts' parameters and the hashes (SPEC 1).
+
+Conventions shared by every module
+----------------------------------
+Coordinates are in mm. The long axis is z; the base (valve plane) is the flat plane z = 0 and the apex points
+to -z (the Land et al. 2015 verification LV keeps its benchmark base plane z = 5). The LV long axis is the
+z-axis. The RV lies on the +y side of the LV, so the septum faces +y and the LV free wall faces -y; +x is taken
+as anterior. Surface tags (facet markers) are
+
+    LV_ENDO = 1 (incl. the LV side of the septum), RV_ENDO = 2 (incl. the RV side of the septum),
+    EPI = 3, BASE = 4,
+
+and the cell marker MYOCARDIUM = 1.
+"""
+
+from __future__ import annotations
+
+import heartpatch  # noqa: F401  (orders MPI before petsc4py/dolfinx)
+
+import dataclasses
+import hashlib
+import json
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import dolfinx
+import dolfinx.mesh
+import numpy as np
+import ufl
+from mpi4py import MPI
+
+from heartpatch.errors import ConfigError, MissingTagError
+
+MARKERS: dict[str, int] = {"LV_ENDO": 1, "RV_ENDO": 2, "EPI": 3, "BASE": 4}
+"""Facet markers of the fixed surface names."""
+
+CELL_MARKERS: dict[str, int] = {"MYOCARDIUM": 1}
+"""Cell markers (a later stage adds PATCH = 2)."""
+
+RESOLUTIONS = ("coarse", "default", "fine")
+
+MESH_SIZE_FACTOR = {"coarse": 0.85, "default": 0.46, "fine": 0.29}
+"""Target tetrahedron edge length as a fraction of the geometry's length scale: the LV wall thickness at the
+base, or half the LV endocardial short semi-axis if that is smaller (so thin cavities stay resolved).
+
+For the default BiV (14 mm basal LV wall) this gives about 12k / 43k / 122k P2 vector dofs."""
+
+GENERATOR_VERSION = 1
+"""Bump whenever the meshing recipe changes: it is part of the cache hash."""
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Parameters
+# ----------------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Ellipsoid:
+    """The ellipsoid (x/a_x)^2 + ((y - y0)/a_y)^2 + (z/c)^2 = 1 (mm), centred on the z = 0 plane.
+
+    ``c`` is the long (z) semi-axis, ``a_x`` and ``a_y`` the short-axis semi-axes.
+    """
+
+    a_x: float
+    a_y: float
+    c: float
+    y0: float = 0.0
+
+    def level(self, p: np.ndarray) -> np.ndarray:
+        """Normalized radius minus one: < 0 inside, 0 on, > 0 outside. ``p`` has shape (n, 3)."""
+        p = np.atleast_2d(p)
+        return np.sqrt((p[:, 0] / self.a_x) ** 2 + ((p[:, 1] - self.y0) / self.a_y) ** 2 + (p[:, 2] / self.c) ** 2) - 1
+
+    def section_scale(self, z: float) -> float:
+        """The factor sqrt(1 - z^2/c^2) by which the short-axis section at height z shrinks."""
+        return math.sqrt(max(0.0, 1.0 - (z / self.c) ** 2))
+
+    def truncated_volume(self, base: float) -> float:
+        """Volume (mm^3) of the part z < base: pi a_x a_y [(b + c) - (b^3 + c^3) / (3 c^2)]."""
+        b, c = base, self.c
+        return math.pi * self.a_x * self.a_y * ((b + c) - (b**3 + c**3) / (3.0 * c**2))
+
+
+def _param(default: float, help: str, unit: str = "mm") -> Any:
+    return field(default=default, metadata={"help": help, "unit": unit})
+
+
+class _Parameters:
+    """Shared behaviour of the geometry parameter sets (frozen dataclasses, lengths in mm)."""
+
+    kind = ""
+
+    def to_dict(self) -> dict[str, float]:
+        return {f.name: float(getattr(self, f.name)) for f in dataclasses.fields(self)}
+
+    @classmethod
+    def names(cls) -> list[str]:
+        return [f.name for f in dataclasses.fields(cls)]
+
+    @classmethod
+    def from_overrides(cls, overrides: Mapping[str, float] | None = None, base=None):
+        """``base`` (default: the defaults) with the named fields replaced; unknown names raise ConfigError."""
+        base = base if base is not None else cls()
+        overrides = dict(overrides or {})
+        unknown = sorted(set(overrides) - set(cls.names()))
+        if unknown:
+            raise ConfigError(
+                f"unknown {cls.kind} geometry parameter(s) {unknown}; allowed: {', '.join(cls.names())}"
+            )
+        try:
+            values = {k: float(v) for k, v in overrides.items()}
+        except (TypeError, ValueError) as exc:
+            raise ConfigError(f"{cls.kind} geometry parameters must be numbers (mm): {exc}") from None
+        params = dataclasses.replace(base, **values)
+        params.validate()
+        return params
+
+    def _positive(self, *names: str) -> None:
+        for n in names:
+            v = getattr(self, n)
+            if not (math.isfinite(v) and v > 0):
+                raise ConfigError(f"{self.kind} geometry parameter {n} = {v} must be a positive length (mm)")
+
+    def _greater(self, big: str, small: str) -> None:
+        if getattr(self, big) <= getattr(self, small):
+            raise ConfigError(
+                f"{self.kind} geometry parameter {big} = {getattr(self, big)} must exceed "
+                f"{small} = {getattr(self, small)}"
+            )
+
+
+@dataclass(frozen=True)
+class BiVParameters(_Parameters):
+    """The idealized biventricular heart (SPEC 1), lengths in mm.
+
+    Four ellipsoids centred on the base plane z = 0: the LV endo- and epicardium are spheroids on the z-axis,
+    the RV endocardium is offset by ``rv_offset`` to +y and its epicardium has semi-axes larger by
+    ``rv_wall``. The defaults describe an adult dilated post-MI heart: LV free wall 13.0 mm thick (normal to
+    the wall, 13.4 mm in the short-axis plane) at mid height, base-to-apex length 96 mm, RV free wall
+    ~5 mm, and unloaded cavities of LV 138 mL and RV 121 mL.
+    """
+
+    kind = "biv"
+
+    lv_endo_r_short: float = _param(28.0, "LV endocardium short-axis semi-axis at the base")
+    lv_endo_r_long: float = _param(84.0, "LV endocardium long semi-axis (base to endocardial apex)")
+    lv_epi_r_short: float = _param(42.0, "LV epicardium short-axis semi-axis at the base")
+    lv_epi_r_long: float = _param(96.0, "LV epicardium long semi-axis (base to epicardial apex)")
+    rv_offset: float = _param(30.0, "RV ellipsoid centre offset from the LV axis towards +y")
+    rv_endo_r_x: float = _param(47.0, "RV endocardium semi-axis along x (the crescent's width)")
+    rv_endo_r_y: float = _param(30.0, "RV endocardium semi-axis along y (septum to free wall)")
+    rv_endo_r_long: float = _param(82.0, "RV endocardium long semi-axis")
+    rv_wall: float = _param(5.0, "RV free wall thickness (RV epicardium semi-axes minus endocardium)")
+    free_wall_angle_deg: float = _param(
+        45.0, "direction of the LV free-wall landmark from lateral (-y) towards anterior (+x)", "deg"
+    )
+
+    @property
+    def base(self) -> float:
+        """z of the base plane (mm)."""
+        return 0.0
+
+    @property
+    def wall_thickness(self) -> float:
+        """LV wall thickness at the base (mm)."""
+        return self.lv_epi_r_short - self.lv_endo_r_short
+
+    @property
+    def length_scale(self) -> float:
+        """min(LV wall thickness, LV endocardial short semi-axis / 2) (mm); sets the mesh size."""
+        return min(self.wall_thickness, 0.5 * self.lv_endo_r_short)
+
+    def lv_endo(self) -> Ellipsoid:
+        return Ellipsoid(self.lv_endo_r_short, self.lv_endo_r_short, self.lv_endo_r_long)
+
+    def lv_epi(self) -> Ellipsoid:
+        return Ellipsoid(self.lv_epi_r_short, self.lv_epi_r_short, self.lv_epi_r_long)
+
+    def rv_endo(self) -> Ellipsoid:
+        return Ellipsoid(self.rv_endo_r_x, self.rv_endo_r_y, self.rv_endo_r_long, self.rv_offset)
+
+    def rv_epi(self) -> Ellipsoid:
+        t = self.rv_wall
+        return Ellipsoid(self.rv_endo_r_x + t, self.rv_endo_r_y + t, self.rv_endo_r_long + t, self.rv_offset)
+
+    def validate(self) -> None:
+        """Raise ConfigError unless the four ellipsoids make a BiV with an RV crescent around the septum."""
+        self._positive(
+            "lv_endo_r_short", "lv_endo_r_long", "lv_epi_r_short", "lv_epi_r_long", "rv_endo_r_x",
+            "rv_endo_r_y", "rv_endo_r_long", "rv_wall",
+        )  # fmt: skip
+        self._greater("lv_epi_r_short", "lv_endo_r_short")
+        self._greater("lv_epi_r_long", "lv_endo_r_long")
+        if self.rv_offset < 0:
+            raise ConfigError(f"biv geometry parameter rv_offset = {self.rv_offset} must be >= 0 (RV on +y)")
+        if self.rv_offset + self.rv_endo_r_y <= self.lv_epi_r_short:
+            raise ConfigError(
+                "biv geometry: the RV endocardium lies inside the LV epicardium (rv_offset + rv_endo_r_y = "
+                f"{self.rv_offset + self.rv_endo_r_y} <= lv_epi_r_short = {self.lv_epi_r_short}); "
+                "increase rv_offset or rv_endo_r_y"
+            )
+        if self.rv_offset - self.rv_endo_r_y >= self.lv_epi_r_short:
+            raise ConfigError(
+                "biv geometry: the RV endocardium does not reach the LV epicardium (rv_offset - rv_endo_r_y = "
+                f"{self.rv_offset - self.rv_endo_r_y} >= lv_epi_r_short = {self.lv_epi_r_short}); "
+                "there would be no septum"
+            )
+
+
+@dataclass(frozen=True)
+class LVParameters(_Parameters):
+    """A truncated ellipsoidal (prolate) LV, lengths in mm.
+
+    Endo- and epicardium are spheroids centred at the origin with short semi-axes ``r_short_*`` (x, y) and
+    long semi-axes ``r_long_*`` (z); the shell is cut by the base plane z = ``base`` (keep z < base). The
+    defaults are the LV of :class:`BiVParameters`; :meth:`land2015` is the verification benchmark.
+    """
+
+    kind = "lv"
+
+    r_short_endo: float = _param(28.0, "endocardium short semi-axis")
+    r_short_epi: float = _param(42.0, "epicardium short semi-axis")
+    r_long_endo: float = _param(84.0, "endocardium long semi-axis")
+    r_long_epi: float = _param(96.0, "epicardium long semi-axis")
+    base: float = _param(0.0, "z of the base plane; the ellipsoids are centred at the origin")
+    free_wall_angle_deg: float = _param(
+        45.0, "direction of the LV free-wall landmark from lateral (-y) towards anterior (+x)", "deg"
+    )
+
+    @classmethod
+    def land2015(cls) -> LVParameters:
+        """Land et al. 2015, problem 2: endo 7/17 mm, epi 10/20 mm, truncated at z = 5 mm."""
+        return cls(r_short_endo=7.0, r_short_epi=10.0, r_long_endo=17.0, r_long_epi=20.0, base=5.0)
+
+    @property
+    def wall_thickness(self) -> float:
+        """Wall thickness at the equator (mm)."""
+        return self.r_short_epi - self.r_short_endo
+
+    @property
+    def length_scale(self) -> float:
+        """min(wall thickness, endocardial short semi-axis / 2) (mm); sets the mesh size."""
+        return min(self.wall_thickness, 0.5 * self.r_short_endo)
+
+    def lv_endo(self) -> Ellipsoid:
+        return Ellipsoid(self.r_short_endo, self.r_short_endo, self.r_long_endo)
+
+    def lv_epi(self) -> Ellipsoid:
+        return Ellipsoid(self.r_short_epi, self.r_short_epi, self.r_long_epi)
+
+    def validate(self) -> None:
+        """Raise ConfigError unless the parameters describe a closed shell cut by the base plane."""
+        self._positive("r_short_endo", "r_short_epi", "r_long_endo", "r_long_epi")
+        self._greater("r_short_epi", "r_short_endo")
+        self._greater("r_long_epi", "r_long_endo")
+        if not -self.r_long_endo < self.base < self.r_long_endo:
+            raise ConfigError(
+                f"lv geometry parameter base = {self.base} must lie inside the cavity "
+                f"(-r_long_endo < base < r_long_endo = {self.r_long_endo}) so the base plane opens it"
+            )
+
+
+PARAMETER_CLASSES: dict[str, type[_Parameters]] = {"biv": BiVParameters, "lv": LVParameters}
+
+
+def check_resolution(resolution: str) -> None:
+    if resolution not in RESOLUTIONS:
+        raise ConfigError(f"resolution = {resolution!r} is not one of {', '.join(RESOLUTIONS)}")
+
+
+def mesh_size(params: BiVParameters | LVParameters, resolution: str) -> float:
+    """Target tetrahedron edge length (mm): a fraction of the length scale (:data:`MESH_SIZE_FACTOR`)."""
+    check_resolution(resolution)
+    return MESH_SIZE_FACTOR[resolution] * params.length_scale
+
+
+def file_hash(path: str | Path) -> str:
+    """sha256 of a user's mesh file: its mesh hash in provenance records."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def geometry_hash(kind: str, params: BiVParameters | LVParameters, resolution: str) -> str:
+    """sha256 of the kind, parameters, resolution, mesh size and :data:`GENERATOR_VERSION` (the cache key)."""
+    payload = {
+        "kind": kind,
+        "parameters": params.to_dict(),
+        "resolution": resolution,
+        "mesh_size": mesh_size(params, resolution),
+        "generator": GENERATOR_VERSION,
+    }
+    return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()
+
+
+# ----------------------------------------------------------------------------------------------------------
+# The Geometry object
+# ----------------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class Geometry:
+    """A tagged tetrahedral heart mesh (affine geometry, mm) and what produced it.
+
+    ``markers`` maps surface names to facet tag values, ``landmarks`` names points and unit directions
+    (e.g. ``"apex"``, ``"base_centre"``, ``"long_axis"``, ``"lv_free_wall_mid"``).
+    """
+
+    mesh: dolfinx.mesh.Mesh
+    facet_tags: dolfinx.mesh.MeshTags
+    cell_tags: dolfinx.mesh.MeshTags
+    markers: dict[str, int]
+    kind: str
+    parameters: dict
+    mesh_hash: str
+    landmarks: dict[str, list[float]]
+    cell_markers: dict[str, int] = field(default_factory=lambda: dict(CELL_MARKERS))
+
+    @property
+    def source(self) -> str:
+        """How error messages name this geometry."""
+        if self.kind == "user":
+            return f"mesh '{self.parameters.get('path', '?')}'"
+        return f"the generated {self.kind} geometry"
+
+    def require(self, *names: str) -> None:
+        """Raise :class:`MissingTagError` naming the first of ``names`` that is not a surface tag."""
+        for name in names:
+            if name not in self.markers:
+                raise MissingTagError(name, self.markers, self.source)
+
+    def ds(self, *names: str, metadata: dict | None = None) -> ufl.Measure:
+        """Exterior-facet measure restricted to the named surfaces (all of them when no name is given)."""
+        self.require(*names)
+        ids = tuple(self.markers[n] for n in names)
+        subdomain_id: Any = "everywhere" if not ids else (ids[0] if len(ids) == 1 else ids)
+        return ufl.Measure(
+            "ds", domain=self.mesh, subdomain_data=self.facet_tags, subdomain_id=subdomain_id,
+            metadata=metadata or {},
+        )  # fmt: skip
+
+    def facet_count(self, name: str) -> int:
+        """Global number of facets tagged ``name``."""
+        self.require(name)
+        return _global_facet_count(self.mesh, self.facet_tags, self.markers[name])
+
+
+def _global_facet_count(mesh, facet_tags, value: int) -> int:
+    n_owned = mesh.topology.index_map(mesh.topology.dim - 1).size_local
+    local = int(np.count_nonzero(facet_tags.indices[facet_tags.values == value] < n_owned))
+    return mesh.comm.allreduce(local, op=MPI.SUM)
