@@ -12,8 +12,9 @@ from scipy.integrate import quad
 
 import heartpatch  # noqa: F401
 from heartpatch import geometry as G
-from heartpatch import patch_mesh as pm
+from heartpatch import fields
 from heartpatch import tissue as T
+from heartpatch.config import InfarctSpec, PatchSpec
 from heartpatch.errors import ConfigError, MeshError, MissingTagError
 from heartpatch.microstructure import compute_fibers
 
@@ -52,26 +53,26 @@ def cell_node_values(f):
 # configuration and profiles
 # --------------------------------------------------------------------------------------------------------------
 def test_specs_validate_their_ranges():
-    spec = T.InfarctSpec()
+    spec = InfarctSpec()
     assert (spec.core_radius, spec.border_radius, spec.kappa, spec.k_f) == (15.0, 30.0, 10.7, 1.24)
     assert spec.distance == "geodesic" and spec.centre is None
     with pytest.raises(ValidationError, match="border_radius"):
-        T.InfarctSpec(core_radius=20.0, border_radius=18.0)
+        InfarctSpec(core_radius=20.0, border_radius=18.0)
     with pytest.raises(ValidationError, match="extra"):
-        T.InfarctSpec(radius=10.0)
+        InfarctSpec(radius=10.0)
     with pytest.raises(ValidationError):
-        T.InfarctSpec(distance="manhattan")
+        InfarctSpec(distance="manhattan")
     with pytest.raises(ValidationError):
-        T.PatchSpec(activation=-0.1)
+        PatchSpec(activation=-0.1)
     with pytest.raises(ValidationError):
-        T.PatchSpec(stiffness=0.0)
+        PatchSpec(stiffness=0.0)
     with pytest.raises(ValidationError, match="transmural patches only"):
-        T.PatchSpec(kind="surface", fibers="circumferential")
+        PatchSpec(kind="surface", fibers="circumferential")
     with pytest.raises(ValidationError, match="surface patches only"):
-        T.PatchSpec(kind="transmural", thickness=3.0)
-    assert T.PatchSpec().fiber_orientation == "circumferential"
-    assert T.PatchSpec(kind="surface").fiber_orientation == "epicardial"
-    assert T.PatchSpec.model_validate({"kind": "surface", "activation": 1.5, "stiffness": 0.5}).thickness == 2.0
+        PatchSpec(kind="transmural", thickness=3.0)
+    assert PatchSpec().fiber_orientation == "circumferential"
+    assert PatchSpec(kind="surface").fiber_orientation == "epicardial"
+    assert PatchSpec.model_validate({"kind": "surface", "activation": 1.5, "stiffness": 0.5}).thickness == 2.0
 
 
 def test_fibrosis_profile_and_scalings():
@@ -96,7 +97,7 @@ def test_reference_quadrature_on_a_sphere():
     c = R_e * np.array([np.cos(0.3), -np.sin(0.3), 0.0]) * np.cos(-0.6) + np.array([0, 0, R_e * np.sin(-0.6)])
     rule = T.geodesic_disc_rule(R_e, R_e, c, r)
     assert rule.weights.sum() == pytest.approx(2 * math.pi * R_e**2 * (1 - math.cos(r / R_e)), rel=5e-5)
-    vols = T.reference_infarct_volumes(R_i, R_i, R_e, R_e, c, T.InfarctSpec())
+    vols = T.reference_infarct_volumes(R_i, R_i, R_e, R_e, c, InfarctSpec())
     shell = (R_e**3 - R_i**3) / 3.0
 
     def cap(s):
@@ -125,7 +126,7 @@ def test_infarct_volumes_geodesic_converge_to_the_exact_values(lv, lv_fine):
     :func:`heartpatch.tissue.reference_infarct_volumes`); the fields represent the distance in P1, whose
     interpolation error (d is a cone at the centre, convex around it) shrinks the core by O(h^2).
     """
-    infarct = T.InfarctSpec()
+    infarct = InfarctSpec()
     ref = T.reference_infarct_volumes(*SPHEROIDS, centre_of(lv[0]), infarct)
     errors = {}
     for name, (g, ms) in {"default": lv, "fine": lv_fine}.items():
@@ -141,20 +142,20 @@ def test_infarct_volumes_geodesic_converge_to_the_exact_values(lv, lv_fine):
 def test_infarct_volumes_euclidean_match_the_capsule(lv_fine):
     """Euclidean mode: volumes of the capsule around the transmural segment, by grid quadrature."""
     g, ms = lv_fine
-    infarct = T.InfarctSpec(distance="euclidean")
+    infarct = InfarctSpec(distance="euclidean")
     ref = T.reference_capsule_volumes(*SPHEROIDS, LV.base, centre_of(g), infarct, spacing=0.5)
     vol = T.tissue_volumes(T.build_tissue(g, ms, infarct))
     assert vol["core"] == pytest.approx(ref["core"], rel=0.03)
     assert vol["border_zone"] == pytest.approx(ref["border_zone"], rel=0.01)
     assert vol["fibrotic"] == pytest.approx(ref["fibrotic"], rel=0.015)
-    geo = T.tissue_volumes(T.build_tissue(g, ms, T.InfarctSpec()))
+    geo = T.tissue_volumes(T.build_tissue(g, ms, InfarctSpec()))
     assert vol["core"] > 1.2 * geo["core"]  # the capsule widens towards the endocardium
 
 
 def test_region_labels(lv_fine):
     """DG0 labels by the centroid distance: cell volumes of each label near the exact region volumes."""
     g, ms = lv_fine
-    infarct = T.InfarctSpec()
+    infarct = InfarctSpec()
     tissue = T.build_tissue(g, ms, infarct)
     ref = T.reference_infarct_volumes(*SPHEROIDS, centre_of(g), infarct)
     labels = T.region_volumes(tissue)
@@ -172,16 +173,16 @@ def test_region_labels(lv_fine):
 # --------------------------------------------------------------------------------------------------------------
 def test_fibrotic_fields_follow_the_spec(lv):
     g, ms = lv
-    infarct = T.InfarctSpec()
+    infarct = InfarctSpec()
     tissue = T.build_tissue(g, ms, infarct)
-    arrays = pm.gather_mesh(g)
-    d = pm.nodal_values(tissue.distance)
+    arrays = T.gather_mesh(g)
+    d = fields.nodal_values(tissue.distance)
     phi = T.fibrosis_profile(d[arrays.cells], 15.0, 30.0)
     np.testing.assert_allclose(cell_node_values(tissue.fibrosis), phi, atol=1e-14)
     np.testing.assert_allclose(cell_node_values(tissue.activation), 1 - phi, atol=1e-14)
     np.testing.assert_allclose(cell_node_values(tissue.scale_b), 1 + 9.7 * phi, atol=1e-12)
     np.testing.assert_allclose(cell_node_values(tissue.scale_b_ff), 1 + 10.94 * phi, atol=1e-12)
-    region = pm.cell_values(tissue.region)
+    region = fields.cell_values(tissue.region)
     dc = d[arrays.cells].mean(axis=1)
     np.testing.assert_array_equal(region, np.where(dc < 15, T.CORE, np.where(dc < 30, T.BORDER_ZONE, T.HEALTHY)))
     assert phi.max() == 1.0 and (phi == 1.0).any(axis=1).sum() > 10
@@ -198,7 +199,7 @@ def test_fibrotic_fields_follow_the_spec(lv):
 
 def test_transmural_patch_replaces_the_fibrotic_tissue(lv):
     g, ms = lv
-    infarct, patch = T.InfarctSpec(), T.PatchSpec(activation=0.3, stiffness=0.5, fibers="native")
+    infarct, patch = InfarctSpec(), PatchSpec(activation=0.3, stiffness=0.5, fibers="native")
     tissue = T.build_tissue(g, ms, infarct, patch)
     fibrotic = T.build_tissue(g, ms, infarct)
     phi = cell_node_values(fibrotic.fibrosis)
@@ -206,7 +207,7 @@ def test_transmural_patch_replaces_the_fibrotic_tissue(lv):
     np.testing.assert_allclose(cell_node_values(tissue.activation), (1 - phi) + 0.3 * phi, atol=1e-14)
     np.testing.assert_allclose(cell_node_values(tissue.scale_b), (1 - phi) + 0.5 * phi, atol=1e-14)
     np.testing.assert_allclose(cell_node_values(tissue.scale_b_ff), (1 - phi) + 0.5 * phi, atol=1e-14)
-    region, before = pm.cell_values(tissue.region), pm.cell_values(fibrotic.region)
+    region, before = fields.cell_values(tissue.region), fields.cell_values(fibrotic.region)
     np.testing.assert_array_equal(region, np.where(before > T.HEALTHY, T.PATCH_REGION, T.HEALTHY))
     assert tissue.e_f is ms.e_f  # native fibres are kept
     # the transmural patch volume is the fibrotic volume (border zone weighted by phi), as in paper Fig. 2D
@@ -217,21 +218,21 @@ def test_transmural_patch_replaces_the_fibrotic_tissue(lv):
 def test_transmural_patch_fibres(biv, orientation):
     """Orthonormal right-handed frame; e_f = e_c (e_l) where phi = 1, native where phi = 0, rotated by phi theta."""
     g, ms = biv
-    tissue = T.build_tissue(g, ms, T.InfarctSpec(), T.PatchSpec(fibers=orientation))
-    ef, es, en = (pm.nodal_values(getattr(tissue, n)) for n in ("e_f", "e_s", "e_n"))
+    tissue = T.build_tissue(g, ms, InfarctSpec(), PatchSpec(fibers=orientation))
+    ef, es, en = (fields.nodal_values(getattr(tissue, n)) for n in ("e_f", "e_s", "e_n"))
     for v in (ef, es, en):
         np.testing.assert_allclose(np.linalg.norm(v, axis=1), 1.0, atol=1e-12)
     np.testing.assert_allclose(np.einsum("ij,ij->i", ef, es), 0.0, atol=1e-12)
     np.testing.assert_allclose(np.cross(ef, es), en, atol=1e-12)
-    et = pm.nodal_values(ms.e_t)
+    et = fields.nodal_values(ms.e_t)
     np.testing.assert_allclose(np.einsum("ij,ij->i", ef, et), 0.0, atol=1e-10)  # still in the wall's tangent plane
-    np.testing.assert_allclose(es, pm.nodal_values(ms.e_s), atol=1e-10)  # sheet angle 0: e_s = e_t stays
-    target = pm.nodal_values(ms.e_c if orientation == "circumferential" else ms.e_l)
-    phi = T.fibrosis_profile(pm.nodal_values(tissue.distance), 15.0, 30.0)
+    np.testing.assert_allclose(es, fields.nodal_values(ms.e_s), atol=1e-10)  # sheet angle 0: e_s = e_t stays
+    target = fields.nodal_values(ms.e_c if orientation == "circumferential" else ms.e_l)
+    phi = T.fibrosis_profile(fields.nodal_values(tissue.distance), 15.0, 30.0)
     core, healthy, bz = phi == 1.0, phi == 0.0, (phi > 0.05) & (phi < 0.95)
     assert core.sum() > 10 and bz.sum() > 20
     np.testing.assert_allclose(np.einsum("ij,ij->i", ef[core], target[core]), 1.0, atol=1e-12)
-    ef0 = pm.nodal_values(ms.e_f)
+    ef0 = fields.nodal_values(ms.e_f)
     np.testing.assert_allclose(ef[healthy], ef0[healthy], atol=1e-12)
     # border zone: the fibre has turned by the fraction phi of the angle from native to target
     full = np.arccos(np.clip(np.einsum("ij,ij->i", ef0[bz], target[bz]), -1, 1))
@@ -243,7 +244,7 @@ def test_transmural_patch_fibres_in_a_cell_space(lv):
     """The rotation works in any fibre space (here DG0): e_f . e_c = 1 in core cells, orthonormal frame."""
     g, _ = lv
     ms0 = compute_fibers(g, space="DG0")
-    tissue = T.build_tissue(g, ms0, T.InfarctSpec(), T.PatchSpec())
+    tissue = T.build_tissue(g, ms0, InfarctSpec(), PatchSpec())
     ef = tissue.e_f.x.array.reshape(-1, 3)
     ec = ms0.e_c.x.array.reshape(-1, 3)
     es = tissue.e_s.x.array.reshape(-1, 3)
@@ -257,17 +258,17 @@ def test_transmural_patch_fibres_in_a_cell_space(lv):
 
 def test_surface_patch_fields(lv):
     g, ms = lv
-    patched = pm.add_surface_patch(g)
-    msp = pm.surface_patch_microstructure(patched, ms)
-    infarct, patch = T.InfarctSpec(), T.PatchSpec(kind="surface", activation=1.5, stiffness=0.5)
+    patched = T.add_surface_patch(g)
+    msp = T.surface_patch_microstructure(patched, ms)
+    infarct, patch = InfarctSpec(), PatchSpec(kind="surface", activation=1.5, stiffness=0.5)
     tissue = T.build_tissue(patched, msp, infarct, patch)
-    a = pm.gather_mesh(patched)
-    layer = a.cell_values == pm.PATCH
+    a = T.gather_mesh(patched)
+    layer = a.cell_values == T.PATCH
     np.testing.assert_array_equal(cell_node_values(tissue.activation)[layer], 1.5)
     np.testing.assert_array_equal(cell_node_values(tissue.scale_b)[layer], 0.5)
     np.testing.assert_array_equal(cell_node_values(tissue.scale_b_ff)[layer], 0.5)
     np.testing.assert_array_equal(cell_node_values(tissue.fibrosis)[layer], 0.0)
-    region = pm.cell_values(tissue.region)
+    region = fields.cell_values(tissue.region)
     np.testing.assert_array_equal(region[layer], T.PATCH_REGION)
     assert not (region[~layer] == T.PATCH_REGION).any()
     # the myocardium under the layer is the same fibrotic wall as without it (distance on the buried epicardium)
@@ -275,8 +276,8 @@ def test_surface_patch_fields(lv):
     without = T.tissue_volumes(T.build_tissue(g, ms, infarct))
     for key in ("myocardium", "core", "border_zone", "fibrotic"):
         assert with_layer[key] == pytest.approx(without[key], rel=1e-10)
-    assert with_layer["patch_layer"] == pytest.approx(pm.patch_volume(patched))
-    assert T.region_volumes(tissue)["patch"] == pytest.approx(pm.patch_volume(patched))
+    assert with_layer["patch_layer"] == pytest.approx(T.patch_volume(patched))
+    assert T.region_volumes(tissue)["patch"] == pytest.approx(T.patch_volume(patched))
     # at the interface the layer's material jumps (DG1), the wall's stays fibrotic
     phi_wall = cell_node_values(tissue.fibrosis)[~layer]
     assert phi_wall.max() == 1.0
@@ -288,32 +289,32 @@ def test_surface_patch_fields(lv):
 def test_errors_name_the_problem(lv, biv):
     g, ms = lv
     with pytest.raises(ConfigError, match="needs an infarct"):
-        T.build_tissue(g, ms, None, T.PatchSpec())
+        T.build_tissue(g, ms, None, PatchSpec())
     c = centre_of(g)
     with pytest.raises(ConfigError, match="from the epicardium"):
-        T.build_tissue(g, ms, T.InfarctSpec(centre=tuple(c * 1.3)))
+        T.build_tissue(g, ms, InfarctSpec(centre=tuple(c * 1.3)))
     with pytest.raises(ConfigError, match="base"):
-        T.build_tissue(g, ms, T.InfarctSpec(centre=(29.0, -29.0, -14.0)))
+        T.build_tissue(g, ms, InfarctSpec(centre=(29.0, -29.0, -14.0)))
     with pytest.raises(MissingTagError, match="PATCH"):
-        T.build_tissue(g, ms, T.InfarctSpec(), T.PatchSpec(kind="surface"))
+        T.build_tissue(g, ms, InfarctSpec(), PatchSpec(kind="surface"))
     no_epi = dataclasses.replace(g, markers={k: v for k, v in g.markers.items() if k != "EPI"})
     with pytest.raises(MissingTagError, match="EPI"):
-        T.build_tissue(no_epi, ms, T.InfarctSpec())
+        T.build_tissue(no_epi, ms, InfarctSpec())
     gb, msb = biv
     rv = G.BiVParameters()
     z = -48.0
     y = rv.rv_offset + (rv.rv_endo_r_y + rv.rv_wall) * math.sqrt(1 - (z / (rv.rv_endo_r_long + rv.rv_wall)) ** 2)
     on_rv_epi = (0.0, y, z)  # on the RV free-wall epicardium
     with pytest.raises(ConfigError, match="RV"):
-        T.build_tissue(gb, msb, T.InfarctSpec(centre=on_rv_epi))
-    patched = pm.add_surface_patch(g)
+        T.build_tissue(gb, msb, InfarctSpec(centre=on_rv_epi))
+    patched = T.add_surface_patch(g)
     with pytest.raises(ConfigError, match="surface-patch layer"):
-        T.build_tissue(patched, pm.surface_patch_microstructure(patched, ms), T.InfarctSpec(), T.PatchSpec())
+        T.build_tissue(patched, T.surface_patch_microstructure(patched, ms), InfarctSpec(), PatchSpec())
     with pytest.raises(MeshError, match="another mesh"):
-        T.build_tissue(patched, ms, T.InfarctSpec(), T.PatchSpec(kind="surface"))
+        T.build_tissue(patched, ms, InfarctSpec(), PatchSpec(kind="surface"))
     no_landmark = dataclasses.replace(g, landmarks={})
     with pytest.raises(ConfigError, match="infarct.centre"):
-        T.build_tissue(no_landmark, ms, T.InfarctSpec())
+        T.build_tissue(no_landmark, ms, InfarctSpec())
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -325,7 +326,7 @@ def test_render_tissue_writes_pictures_and_paraview_files(lv, tmp_path):
     from heartpatch.render import REGION_COLOURS, render_tissue
 
     g, ms = lv
-    tissue = T.build_tissue(g, ms, T.InfarctSpec(), T.PatchSpec())
+    tissue = T.build_tissue(g, ms, InfarctSpec(), PatchSpec())
     paths = render_tissue(g, tissue, ms, tmp_path)
     names = {p.name for p in paths}
     assert {"regions.png", "patch.png", "fibers.png", "tissue.vtu", "tissue.xdmf"} <= names

@@ -171,21 +171,22 @@ def build_anatomy(case: CaseConfig, comm=MPI.COMM_WORLD, cache_dir=None):
 
     Returns ``(geometry, microstructure, tissue)``; ``tissue`` is None for a healthy heart.
     """
-    from heartpatch import patch_mesh
-    from heartpatch.tissue import build_tissue
+    from heartpatch.tissue import (
+        add_surface_patch, build_tissue, default_infarct_centre, surface_patch_microstructure, thin_infarct,
+    )
 
     qdeg = case.numerics.quadrature_degree
     geo = build_geometry(case.geometry, comm, cache_dir=cache_dir)
     infarct, patch = case.infarct, case.patch
     if infarct is not None and infarct.morphology == "thinned":
-        geo = patch_mesh.thin_infarct(geo, infarct, fraction=infarct.thinning)
+        geo = thin_infarct(geo, infarct, fraction=infarct.thinning)
     if patch is not None and patch.kind == "surface":
         ms_p1 = build_microstructure(geo, case.fibers.model_copy(update={"space": "P1"}), qdeg)
-        centre = infarct.centre if infarct.centre is not None else patch_mesh.default_infarct_centre(geo)
-        geo = patch_mesh.add_surface_patch(
+        centre = infarct.centre if infarct.centre is not None else default_infarct_centre(geo)
+        geo = add_surface_patch(
             geo, centre=centre, thickness=patch.thickness, radius=patch.radius, layers=patch.layers
         )
-        ms = patch_mesh.surface_patch_microstructure(geo, ms_p1)
+        ms = surface_patch_microstructure(geo, ms_p1)
         space = f"Q{qdeg}" if case.fibers.space == "quadrature" else case.fibers.space
         ms = fibers_in_space(ms, space)
     else:

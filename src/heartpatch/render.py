@@ -24,8 +24,9 @@ import heartpatch  # noqa: F401  (orders MPI before dolfinx)
 import dolfinx
 import dolfinx.io
 
-from heartpatch import patch_mesh as pm
-from heartpatch.tissue import PATCH_REGION, REGION_NAMES, Tissue
+from heartpatch.fields import cell_values, is_degree_one_lagrange, nodal_values
+from heartpatch.meshkit import project_to_surface
+from heartpatch.tissue import PATCH, PATCH_REGION, REGION_NAMES, Tissue, gather_mesh, myocardial_epicardium
 
 if TYPE_CHECKING:
     from heartpatch.geometry import Geometry
@@ -49,8 +50,8 @@ def _vector_field(f: dolfinx.fem.Function, n_nodes: int, n_cells: int) -> tuple[
     """("point", (N, 3)) for a P1 vector field, else ("cell", (M, 3)) cell averages (renormalised)."""
     V = f.function_space
     bs = V.dofmap.index_map_bs
-    if pm.is_degree_one_lagrange(V, continuous=True):
-        return "point", pm.nodal_values(f).reshape(n_nodes, bs)
+    if is_degree_one_lagrange(V, continuous=True):
+        return "point", nodal_values(f).reshape(n_nodes, bs)
     else:
         n = V.mesh.topology.index_map(3).size_local
         vals = f.x.array.reshape(-1, bs)[V.dofmap.list[:n]].mean(axis=1)
@@ -68,25 +69,25 @@ def tissue_grid(geometry: Geometry, tissue: Tissue, microstructure: Microstructu
     """
     import pyvista as pv
 
-    arrays = pm.gather_mesh(geometry)
+    arrays = gather_mesh(geometry)
     n_nodes, n_cells = len(arrays.points), len(arrays.cells)
     cells = np.hstack([np.full((n_cells, 1), 4), arrays.cells]).ravel()
     grid = pv.UnstructuredGrid(cells, np.full(n_cells, pv.CellType.TETRA, dtype=np.uint8), arrays.points)
-    grid.cell_data["region"] = pm.cell_values(tissue.region).astype(np.int32)
+    grid.cell_data["region"] = cell_values(tissue.region).astype(np.int32)
     grid.cell_data["cell_tag"] = arrays.cell_values
     for name in ("fibrosis", "activation", "scale_b", "scale_b_ff"):
         grid.cell_data[name] = _cellwise(getattr(tissue, name)).mean(axis=1)
-    grid.point_data["distance"] = np.minimum(pm.nodal_values(tissue.distance), 1e3)
+    grid.point_data["distance"] = np.minimum(nodal_values(tissue.distance), 1e3)
     for name in ("e_f", "e_s", "e_n"):
         where, vals = _vector_field(getattr(tissue, name), n_nodes, n_cells)
         (grid.point_data if where == "point" else grid.cell_data)[name] = vals
     if microstructure is not None:
         for name in ("transmural", "apex_base"):
-            grid.point_data[name] = pm.nodal_values(getattr(microstructure, name))
+            grid.point_data[name] = nodal_values(getattr(microstructure, name))
     if tissue.patch is not None and tissue.patch.kind == "surface":
-        patch_nodes = np.unique(arrays.cells[arrays.cell_values == pm.PATCH])
-        epi = pm.myocardial_epicardium(arrays, geometry.markers)
-        proj = pm.project_to_surface(arrays.points[patch_nodes], arrays.points, epi)
+        patch_nodes = np.unique(arrays.cells[arrays.cell_values == PATCH])
+        epi = myocardial_epicardium(arrays, geometry.markers)
+        proj = project_to_surface(arrays.points[patch_nodes], arrays.points, epi)
         height = np.zeros(n_nodes)
         height[patch_nodes] = proj.distance
         grid.point_data["patch_height"] = height
@@ -267,7 +268,7 @@ def _write_xdmf(tissue: Tissue, path: Path) -> list[Path]:
         xdmf.write_function(tissue.distance)
         for name in ("e_f", "e_s", "e_n"):
             f = getattr(tissue, name)
-            if pm.is_degree_one_lagrange(f.function_space, continuous=True):
+            if is_degree_one_lagrange(f.function_space, continuous=True):
                 f.name = name
                 xdmf.write_function(f)
     return [path]

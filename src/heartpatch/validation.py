@@ -50,7 +50,7 @@ NEEDED_BY = {"run": "the coupled BiV heartbeat (heartpatch run)", "inflate": "pa
 T_RANGE = (0.1, 5.0)
 #: dt_active may be at most this fraction of the ventricular twitch 1.8 (t_es - t_ed)
 TWITCH_STEPS = 8
-#: how far (mm) an infarct / patch centre may lie from the epicardium (as heartpatch.patch_mesh)
+#: how far (mm) an infarct / patch centre may lie from the epicardium (as heartpatch.tissue.MAX_CENTRE_OFFSET)
 MAX_CENTRE_OFFSET = 5.0
 MESH_SUFFIXES = (".msh", ".xdmf", ".vtu", ".vtk")
 
@@ -398,19 +398,21 @@ def check_user_mesh(case: CaseConfig, purpose: str, comm) -> tuple[Any, str]:
 
 def check_tissue_on_mesh(case: CaseConfig, geometry) -> None:
     """Infarct and patch on a user's mesh: as :mod:`heartpatch.tissue` does it, before fibers are computed."""
-    from heartpatch import patch_mesh as pm
+    from heartpatch.tissue import (
+        check_inside_heart, default_infarct_centre, gather_mesh, locate_on_lv_wall, wall_distance,
+    )
 
     inf, patch = case.infarct, case.patch
     if inf is None:
         return
-    arrays = pm.gather_mesh(geometry)
-    centre = pm.default_infarct_centre(geometry) if inf.centre is None else np.asarray(inf.centre)
-    wp = pm.locate_on_lv_wall(arrays, geometry.markers, centre)
-    d = pm.wall_distance(arrays, geometry.markers, wp, inf.distance, reach=inf.border_radius)
-    pm.check_inside_heart(arrays, geometry.markers, d, inf.border_radius, "infarct.border_radius")
+    arrays = gather_mesh(geometry)
+    centre = default_infarct_centre(geometry) if inf.centre is None else np.asarray(inf.centre)
+    wp = locate_on_lv_wall(arrays, geometry.markers, centre)
+    d = wall_distance(arrays, geometry.markers, wp, inf.distance, reach=inf.border_radius)
+    check_inside_heart(arrays, geometry.markers, d, inf.border_radius, "infarct.border_radius")
     if patch is not None and patch.kind == "surface":
-        g = pm.wall_distance(arrays, geometry.markers, wp, "geodesic", reach=patch.radius)
-        pm.check_inside_heart(arrays, geometry.markers, g, patch.radius, "patch.radius")
+        g = wall_distance(arrays, geometry.markers, wp, "geodesic", reach=patch.radius)
+        check_inside_heart(arrays, geometry.markers, g, patch.radius, "patch.radius")
 
 
 def check_restart(case: CaseConfig, path, mesh_hash: str | None = None):

@@ -1,4 +1,4 @@
-"""Mesh operations of SPEC 4-5: geodesic distance, chronic thinning, the epicardial patch layer and its fibres."""
+"""Mesh surgery of SPEC 4-5 (tissue.surgery, tissue.wall, meshkit): geodesic distance, thinning, the patch layer."""
 
 from __future__ import annotations
 
@@ -19,9 +19,10 @@ import dolfinx
 from mpi4py import MPI
 
 from heartpatch import geometry as G
+from heartpatch import fields
 from heartpatch import meshkit as mk
-from heartpatch import patch_mesh as pm
 from heartpatch import tissue as T
+from heartpatch.config import InfarctSpec
 from heartpatch.errors import ConfigError
 from heartpatch.microstructure import compute_fibers
 
@@ -53,12 +54,12 @@ def centre(lv):
 
 @pytest.fixture(scope="module")
 def thinned(lv):
-    return pm.thin_infarct(lv, T.InfarctSpec())
+    return T.thin_infarct(lv, InfarctSpec())
 
 
 @pytest.fixture(scope="module")
 def patched(lv):
-    return pm.add_surface_patch(lv)
+    return T.add_surface_patch(lv)
 
 
 def surface_mesh(shape: str, h: float):
@@ -93,7 +94,7 @@ def lv_cavity_volume(geometry) -> float:
     return geometry.mesh.comm.allreduce(float(local), op=MPI.SUM)
 
 
-def facet_counts(arrays: pm.MeshArrays) -> dict[int, int]:
+def facet_counts(arrays: T.MeshArrays) -> dict[int, int]:
     v, c = np.unique(arrays.facet_values, return_counts=True)
     return dict(zip(v.tolist(), c.tolist()))
 
@@ -111,7 +112,7 @@ def test_geodesic_distance_is_exact_on_a_plane():
     """The virtual-source fast marching update is exact for a point source on a flat triangulation."""
     x, tri = surface_mesh("disc", 4.0)
     source = np.array([3.3, -2.1, 0.0])
-    g = pm.geodesic_distance(x, tri, source)
+    g = mk.geodesic_distance(x, tri, source)
     used = np.unique(tri)
     np.testing.assert_allclose(g[used], np.linalg.norm(x[used] - source, axis=1), atol=1e-9)
 
@@ -122,7 +123,7 @@ def test_geodesic_distance_on_a_sphere():
     x, tri = surface_mesh("sphere", 5.0)
     direction = np.array([0.3, -0.8, 0.2]) / np.linalg.norm([0.3, -0.8, 0.2])
     source = R * direction
-    g = pm.geodesic_distance(x, tri, source, stop=45.0)
+    g = mk.geodesic_distance(x, tri, source, stop=45.0)
     used = np.unique(tri)
     u = x[used] / np.linalg.norm(x[used], axis=1)[:, None]
     exact = R * np.arccos(np.clip(u @ direction, -1, 1))
@@ -133,7 +134,7 @@ def test_geodesic_distance_on_a_sphere():
     e = np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]])
     A = sp.csr_matrix((np.linalg.norm(x[e[:, 0]] - x[e[:, 1]], axis=1), (e[:, 0], e[:, 1])), shape=(len(x),) * 2)
     A = A.maximum(A.T)
-    proj = pm.project_to_surface(source[None], x, tri)  # the march starts at the source's foot on the mesh
+    proj = mk.project_to_surface(source[None], x, tri)  # the march starts at the source's foot on the mesh
     foot, t0 = proj.foot[0], tri[proj.triangle[0]]
     dijkstra = np.min([csg.dijkstra(A, indices=v) + np.linalg.norm(x[v] - foot) for v in t0], axis=0)
     fin = np.isfinite(g)
@@ -145,7 +146,7 @@ def test_closest_point_on_triangles():
     rng = np.random.default_rng(0)
     a, b, c = (rng.normal(size=(400, 3)) for _ in range(3))
     p = 2 * rng.normal(size=(400, 3))
-    q, bary = pm.closest_point_on_triangles(p, a, b, c)
+    q, bary = mk.closest_point_on_triangles(p, a, b, c)
     assert np.all(bary >= -1e-12) and np.allclose(bary.sum(axis=1), 1.0)
     np.testing.assert_allclose(q, bary[:, :1] * a + bary[:, 1:2] * b + bary[:, 2:] * c)
     # no sampled point of the triangle is closer
@@ -157,11 +158,11 @@ def test_closest_point_on_triangles():
 
 def test_gather_and_rebuild_roundtrip(lv):
     """gather -> build_mesh reproduces nodes, cells, tags and the dolfinx surface measures."""
-    a = pm.gather_mesh(lv)
-    same = pm.derived_geometry(lv, a, "copy", {})
-    b = pm.gather_mesh(same)
+    a = T.gather_mesh(lv)
+    same = T.derived_geometry(lv, a, "copy", {})
+    b = T.gather_mesh(same)
     assert facet_counts(a) == facet_counts(b)
-    volume = [np.abs(pm.signed_volumes(m.points, m.cells)).sum() for m in (a, b)]
+    volume = [np.abs(mk.signed_volumes(m.points, m.cells)).sum() for m in (a, b)]
     assert volume[0] == pytest.approx(volume[1], rel=1e-12)
     for name in ("LV_ENDO", "EPI", "BASE"):
         assert np.isclose(assemble_area(lv, name), assemble_area(same, name), rtol=1e-12)
@@ -172,7 +173,7 @@ def test_gather_and_rebuild_roundtrip(lv):
 # chronic thinning (SPEC 4)
 # --------------------------------------------------------------------------------------------------------------
 def test_thinning_keeps_topology_tags_and_validity(lv, thinned):
-    a, b = pm.gather_mesh(lv), pm.gather_mesh(thinned)
+    a, b = T.gather_mesh(lv), T.gather_mesh(thinned)
     assert facet_counts(a) == facet_counts(b)
     assert np.array_equal(np.unique(a.cell_values), np.unique(b.cell_values))
     assert len(a.cells) == len(b.cells) and len(a.points) == len(b.points)
@@ -188,15 +189,15 @@ def test_thinning_keeps_topology_tags_and_validity(lv, thinned):
 
 def test_thinning_moves_only_the_fibrotic_endocardium(lv, thinned, centre):
     """Wall at the centre thinned by 37.8 %; epicardium, base and remote wall untouched."""
-    a, b = pm.gather_mesh(lv), pm.gather_mesh(thinned)
+    a, b = T.gather_mesh(lv), T.gather_mesh(thinned)
     # same node numbering? match by the fixed surfaces instead of assuming it
     tree_fixed = cKDTree(b.points)
     fixed = a.nodes_tagged(lv.markers, "EPI", "BASE")
     assert np.max(tree_fixed.query(a.points[fixed])[0]) < 1e-9
-    wp0 = pm.locate_on_lv_wall(a, lv.markers, centre)
-    wp1 = pm.locate_on_lv_wall(b, thinned.markers, centre)
+    wp0 = T.locate_on_lv_wall(a, lv.markers, centre)
+    wp1 = T.locate_on_lv_wall(b, thinned.markers, centre)
     assert wp1.thickness / wp0.thickness == pytest.approx(1 - 0.378, abs=0.015)
-    d = pm.wall_distance(a, lv.markers, wp0, reach=45.0)
+    d = T.wall_distance(a, lv.markers, wp0, reach=45.0)
     move = tree_fixed.query(a.points)[0]  # distance to the nearest thinned node: 0 for unmoved nodes
     endo = a.nodes_tagged(lv.markers, "LV_ENDO")
     assert np.max(move[endo[d[endo] > 30.0]]) < 1e-9  # remote endocardium: prescribed zero
@@ -207,7 +208,7 @@ def test_thinning_moves_only_the_fibrotic_endocardium(lv, thinned, centre):
 
 def test_thinning_cavity_volume_gain(lv, lv_fine, thinned, centre):
     """The LV cavity grows by the wall volume removed: exact integral on the spheroids, converging O(h^2)."""
-    infarct = T.InfarctSpec()
+    infarct = InfarctSpec()
     ref = T.reference_thinning_volume(LV.r_short_endo, LV.r_long_endo, LV.r_short_epi, LV.r_long_epi, centre, infarct)
     # rough size: area of the thinned endocardium x its mean displacement (0.378 x 13 mm x mean taper)
     rough = math.pi * (22.5 * 28.0 / 42.0) ** 2 * 0.378 * 13.0
@@ -215,15 +216,15 @@ def test_thinning_cavity_volume_gain(lv, lv_fine, thinned, centre):
     gain = lv_cavity_volume(thinned) - lv_cavity_volume(lv)
     assert gain > 0
     err_default = gain / ref - 1
-    gain_fine = lv_cavity_volume(pm.thin_infarct(lv_fine, infarct)) - lv_cavity_volume(lv_fine)
+    gain_fine = lv_cavity_volume(T.thin_infarct(lv_fine, infarct)) - lv_cavity_volume(lv_fine)
     err_fine = gain_fine / ref - 1
     assert abs(err_default) < 0.06 and abs(err_fine) < 0.03
     assert abs(err_fine) < 0.6 * abs(err_default)  # second order: (4.1/6.4)^2 = 0.41
 
 
 def test_thinning_of_the_biv_leaves_the_rv_alone(biv):
-    th = pm.thin_infarct(biv, T.InfarctSpec())
-    a, b = pm.gather_mesh(biv), pm.gather_mesh(th)
+    th = T.thin_infarct(biv, InfarctSpec())
+    a, b = T.gather_mesh(biv), T.gather_mesh(th)
     rv = a.nodes_tagged(biv.markers, "RV_ENDO")
     assert np.max(cKDTree(b.points).query(a.points[rv])[0]) < 1e-9
     assert G.check_tetrahedra(b.points, b.cells).valid
@@ -232,49 +233,49 @@ def test_thinning_of_the_biv_leaves_the_rv_alone(biv):
 
 def test_thinning_errors(lv):
     with pytest.raises(ConfigError, match="base"):
-        pm.thin_infarct(lv, T.InfarctSpec(centre=(29.0, -29.0, -14.0)))
+        T.thin_infarct(lv, InfarctSpec(centre=(29.0, -29.0, -14.0)))
     with pytest.raises(ConfigError, match="fraction"):
-        pm.thin_infarct(lv, T.InfarctSpec(), fraction=1.2)
+        T.thin_infarct(lv, InfarctSpec(), fraction=1.2)
 
 
 # --------------------------------------------------------------------------------------------------------------
 # surface patch layer (SPEC 5)
 # --------------------------------------------------------------------------------------------------------------
 def test_surface_patch_is_one_valid_conforming_body(lv, patched):
-    a, b = pm.gather_mesh(lv), pm.gather_mesh(patched)
-    layer = b.cell_values == pm.PATCH
-    assert patched.cell_markers["PATCH"] == pm.PATCH and layer.any()
-    assert np.array_equal(b.cell_values[~layer], np.full((~layer).sum(), pm.MYOCARDIUM))
+    a, b = T.gather_mesh(lv), T.gather_mesh(patched)
+    layer = b.cell_values == T.PATCH
+    assert patched.cell_markers["PATCH"] == T.PATCH and layer.any()
+    assert np.array_equal(b.cell_values[~layer], np.full((~layer).sum(), T.MYOCARDIUM))
     report = G.check_tetrahedra(b.points, b.cells)
     assert report.valid and report.num_components == 1  # bonded: the layer shares the epicardial nodes
     quality = mk.radius_ratio(b.points, b.cells)
     assert quality[layer].min() > 0.03  # thin layer (<= 2 mm over ~6 mm triangles); rim collapsed, not cut
     assert np.isclose(quality[~layer].min(), mk.radius_ratio(a.points, a.cells).min())
     # the layer's nodes: the shared epicardial ones plus new ones above them, at most `thickness` away
-    epi = pm.myocardial_epicardium(b, patched.markers)
+    epi = T.myocardial_epicardium(b, patched.markers)
     nodes = np.unique(b.cells[layer])
     shared = np.intersect1d(nodes, np.unique(b.cells[~layer]))
     assert np.all(np.isin(shared, epi))
-    height = pm.project_to_surface(b.points[nodes], b.points, epi).distance
+    height = mk.project_to_surface(b.points[nodes], b.points, epi).distance
     assert height.max() <= 2.0 + 1e-9 and height.max() > 1.9
     assert patched.landmarks["patch_centre"] and patched.parameters["surface_patch"]["thickness"] == 2.0
 
 
 def test_surface_patch_epi_tag_moves_to_the_outer_surface(lv, patched):
-    b = pm.gather_mesh(patched)
+    b = T.gather_mesh(patched)
     n = len(b.points)
-    layer = b.cell_values == pm.PATCH
-    boundary = pm._face_keys(pm.boundary_faces(b.cells, n), n)
-    tagged = pm._face_keys(b.facets, n)
+    layer = b.cell_values == T.PATCH
+    boundary = mk.face_keys(mk.boundary_faces(b.cells, n), n)
+    tagged = mk.face_keys(b.facets, n)
     assert set(boundary.tolist()) == set(tagged.tolist())  # every boundary face tagged, no interior face tagged
-    epi_keys = pm._face_keys(b.facets_tagged(patched.markers, "EPI"), n)
-    layer_faces = pm._face_keys(b.cells[layer][:, pm._TET_FACES].reshape(-1, 3), n)
-    myo_faces = pm._face_keys(b.cells[~layer][:, pm._TET_FACES].reshape(-1, 3), n)
+    epi_keys = mk.face_keys(b.facets_tagged(patched.markers, "EPI"), n)
+    layer_faces = mk.face_keys(b.cells[layer][:, mk.TET_FACES].reshape(-1, 3), n)
+    myo_faces = mk.face_keys(b.cells[~layer][:, mk.TET_FACES].reshape(-1, 3), n)
     interface = np.intersect1d(layer_faces, myo_faces)
     assert len(interface) > 0 and not np.isin(interface, epi_keys).any()  # buried epicardium untagged
     outer = np.intersect1d(layer_faces, boundary)
     assert np.all(np.isin(outer, epi_keys))  # the patch's outer surface is EPI
-    a = pm.gather_mesh(lv)
+    a = T.gather_mesh(lv)
     assert facet_counts(a)[lv.markers["LV_ENDO"]] == facet_counts(b)[lv.markers["LV_ENDO"]]
     assert facet_counts(a)[lv.markers["BASE"]] == facet_counts(b)[lv.markers["BASE"]]
     # EPI area (dolfinx tags on the distributed mesh): grows by the lens' extra outer area, a fraction of it
@@ -294,56 +295,56 @@ def test_surface_patch_volume_matches_the_lens(lv, lv_fine, patched, centre):
     flat = T.flat_lens_volume(2.0, 30.0)
     assert flat == pytest.approx(math.pi * 900.0)
     assert 1.005 < ref / flat < 1.03
-    err = pm.patch_volume(patched) / ref - 1
-    err_fine = pm.patch_volume(pm.add_surface_patch(lv_fine)) / ref - 1
+    err = T.patch_volume(patched) / ref - 1
+    err_fine = T.patch_volume(T.add_surface_patch(lv_fine)) / ref - 1
     assert abs(err) < 0.012 and abs(err_fine) < 0.006
     assert abs(err_fine) < abs(err)
 
 
 def test_surface_patch_on_the_thinned_morphology(patched, thinned):
     """Thinning leaves the epicardium alone, so the patch is the same layer on the thinned heart."""
-    thin_patched = pm.add_surface_patch(thinned)
-    b = pm.gather_mesh(thin_patched)
+    thin_patched = T.add_surface_patch(thinned)
+    b = T.gather_mesh(thin_patched)
     report = G.check_tetrahedra(b.points, b.cells)
     assert report.valid and report.num_components == 1
-    assert pm.patch_volume(thin_patched) == pytest.approx(pm.patch_volume(patched), rel=1e-9)
+    assert T.patch_volume(thin_patched) == pytest.approx(T.patch_volume(patched), rel=1e-9)
 
 
 def test_surface_patch_on_the_biv(biv):
-    p = pm.add_surface_patch(biv, thickness=2.0, radius=30.0, layers=3)
-    b = pm.gather_mesh(p)
+    p = T.add_surface_patch(biv, thickness=2.0, radius=30.0, layers=3)
+    b = T.gather_mesh(p)
     report = G.check_tetrahedra(b.points, b.cells)
     assert report.valid and report.num_components == 1
-    assert mk.radius_ratio(b.points, b.cells)[b.cell_values == pm.PATCH].min() > 0.02
-    assert facet_counts(pm.gather_mesh(biv))[biv.markers["RV_ENDO"]] == facet_counts(b)[biv.markers["RV_ENDO"]]
+    assert mk.radius_ratio(b.points, b.cells)[b.cell_values == T.PATCH].min() > 0.02
+    assert facet_counts(T.gather_mesh(biv))[biv.markers["RV_ENDO"]] == facet_counts(b)[biv.markers["RV_ENDO"]]
 
 
 def test_patched_geometry_survives_write_and_read(patched, tmp_path):
     back = G.read_geometry(G.write_geometry(patched, tmp_path / "geo"), MPI.COMM_WORLD)
-    a, b = pm.gather_mesh(patched), pm.gather_mesh(back)
+    a, b = T.gather_mesh(patched), T.gather_mesh(back)
     assert facet_counts(a) == facet_counts(b)
     assert np.array_equal(np.unique(a.cell_values, return_counts=True), np.unique(b.cell_values, return_counts=True))
-    assert back.cell_markers["PATCH"] == pm.PATCH and back.mesh_hash == patched.mesh_hash
-    assert pm.patch_volume(back) == pytest.approx(pm.patch_volume(patched), rel=1e-12)
+    assert back.cell_markers["PATCH"] == T.PATCH and back.mesh_hash == patched.mesh_hash
+    assert T.patch_volume(back) == pytest.approx(T.patch_volume(patched), rel=1e-12)
 
 
 def test_surface_patch_errors(lv, patched, centre):
     with pytest.raises(ConfigError, match="from the epicardium"):
-        pm.add_surface_patch(lv, centre=centre * 1.5)
+        T.add_surface_patch(lv, centre=centre * 1.5)
     with pytest.raises(ConfigError, match="base"):
-        pm.add_surface_patch(lv, radius=50.0)
+        T.add_surface_patch(lv, radius=50.0)
     with pytest.raises(ConfigError, match="already"):
-        pm.add_surface_patch(patched)
+        T.add_surface_patch(patched)
 
 
 def test_surface_patch_fibres(lv, patched):
     """Myocardium keeps its fibres; the layer gets the epicardial fibre, tangent to the epicardium."""
     ms = compute_fibers(lv)
-    msp = pm.surface_patch_microstructure(patched, ms)
-    a, b = pm.gather_mesh(lv), pm.gather_mesh(patched)
-    ef_src = pm.nodal_values(ms.e_f)
-    ef = pm.nodal_values(msp.e_f)
-    es, en = pm.nodal_values(msp.e_s), pm.nodal_values(msp.e_n)
+    msp = T.surface_patch_microstructure(patched, ms)
+    a, b = T.gather_mesh(lv), T.gather_mesh(patched)
+    ef_src = fields.nodal_values(ms.e_f)
+    ef = fields.nodal_values(msp.e_f)
+    es, en = fields.nodal_values(msp.e_s), fields.nodal_values(msp.e_n)
     # orthonormal, right-handed everywhere
     for v in (ef, es, en):
         np.testing.assert_allclose(np.linalg.norm(v, axis=1), 1.0, atol=1e-12)
@@ -354,9 +355,9 @@ def test_surface_patch_fibres(lv, patched):
     np.testing.assert_allclose(ef[native], ef_src[idx[native]], atol=1e-14)
     layer_nodes = np.flatnonzero(~native)
     assert len(layer_nodes) > 0
-    epi = pm.myocardial_epicardium(b, patched.markers)
-    proj = pm.project_to_surface(b.points[layer_nodes], b.points, epi)
-    n = proj.interpolate(epi, pm.vertex_normals(b.points, epi))
+    epi = T.myocardial_epicardium(b, patched.markers)
+    proj = mk.project_to_surface(b.points[layer_nodes], b.points, epi)
+    n = proj.interpolate(epi, mk.vertex_normals(b.points, epi))
     n /= np.linalg.norm(n, axis=1)[:, None]
     np.testing.assert_allclose(np.einsum("ij,ij->i", ef[layer_nodes], n), 0.0, atol=1e-12)  # tangent
     np.testing.assert_allclose(np.abs(np.einsum("ij,ij->i", es[layer_nodes], n)), 1.0, atol=1e-12)
@@ -364,8 +365,8 @@ def test_surface_patch_fibres(lv, patched):
     below = proj.interpolate(epi, ef)
     cos = np.abs(np.einsum("ij,ij->i", ef[layer_nodes], below)) / np.linalg.norm(below, axis=1)
     assert np.degrees(np.arccos(np.clip(cos, -1, 1))).max() < 5.0
-    np.testing.assert_allclose(pm.nodal_values(msp.transmural)[layer_nodes], 1.0)
-    alpha = pm.nodal_values(msp.alpha)[layer_nodes]
+    np.testing.assert_allclose(fields.nodal_values(msp.transmural)[layer_nodes], 1.0)
+    alpha = fields.nodal_values(msp.alpha)[layer_nodes]
     assert np.all(np.abs(alpha + 60.0) < 8.0)
 
 
@@ -380,13 +381,14 @@ def test_mesh_operations_in_parallel_match_serial(tmp_path: Path, lv, centre):
         import json, sys
         import numpy as np
         from mpi4py import MPI
-        from heartpatch import geometry as G, patch_mesh as pm, tissue as T
+        from heartpatch import geometry as G, tissue as T
+        from heartpatch.config import InfarctSpec
         g = G.lv_ellipsoid(resolution="default")
-        th = pm.thin_infarct(g, T.InfarctSpec())
-        sp = pm.add_surface_patch(th)
+        th = T.thin_infarct(g, InfarctSpec())
+        sp = T.add_surface_patch(th)
         t = G.surface_triangles(th, "LV_ENDO")
         cav = MPI.COMM_WORLD.allreduce(-np.einsum("ij,ij->i", t[:, 0], np.cross(t[:, 1], t[:, 2])).sum() / 6)
-        out = {"patch": pm.patch_volume(sp), "cavity": cav, "cells": sp.mesh.topology.index_map(3).size_global,
+        out = {"patch": T.patch_volume(sp), "cavity": cav, "cells": sp.mesh.topology.index_map(3).size_global,
                "epi": sp.facet_count("EPI")}
         if MPI.COMM_WORLD.rank == 0:
             print(json.dumps(out))
@@ -398,9 +400,9 @@ def test_mesh_operations_in_parallel_match_serial(tmp_path: Path, lv, centre):
     import json
 
     par = json.loads(res.stdout.strip().splitlines()[-1])
-    th = pm.thin_infarct(lv, T.InfarctSpec())
-    sp_ = pm.add_surface_patch(th)
-    assert par["patch"] == pytest.approx(pm.patch_volume(sp_), rel=1e-12)
+    th = T.thin_infarct(lv, InfarctSpec())
+    sp_ = T.add_surface_patch(th)
+    assert par["patch"] == pytest.approx(T.patch_volume(sp_), rel=1e-12)
     assert par["cavity"] == pytest.approx(lv_cavity_volume(th), rel=1e-12)
     assert par["cells"] == sp_.mesh.topology.index_map(3).size_global
     assert par["epi"] == sp_.facet_count("EPI")
