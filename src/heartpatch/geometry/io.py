@@ -70,7 +70,7 @@ def gmsh_session(name: str):
 
 
 def cell_partitioner():
-    """The partitioner of every heartpatch mesh: ghosts shared across facets, 2 ghost layers."""
+    """The partitioner of every heartpatch mesh: ghost cells across shared facets (at most 2 cells a facet)."""
     return dolfinx.mesh.create_cell_partitioner(dolfinx.mesh.GhostMode.shared_facet, 2)
 
 
