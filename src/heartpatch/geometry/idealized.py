@@ -22,7 +22,7 @@ import numpy as np
 from mpi4py import MPI
 
 from heartpatch.errors import ConfigError, HeartpatchError, MeshError
-from heartpatch.geometry import cache
+import heartpatch.geometry.cache as cache
 from heartpatch.geometry.io import cell_partitioner, gmsh_session, name_mesh_and_tags, raise_on_all_ranks
 from heartpatch.geometry.model import (
     CELL_MARKERS, MARKERS, BiVParameters, Ellipsoid, Geometry, LVParameters, check_resolution, geometry_hash,
