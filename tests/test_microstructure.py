@@ -31,18 +31,19 @@ from heartpatch.errors import ConfigError, MeshError, MissingTagError
 
 
 @pytest.fixture(scope="module")
-def cache_root(tmp_path_factory) -> Path:
-    return tmp_path_factory.mktemp("microstructure_cache")
+def cache_root(mesh_cache) -> Path:
+    """The session mesh cache (conftest.py), which holds the coarse BiV for the 2-rank test."""
+    return mesh_cache
 
 
 @pytest.fixture(scope="module")
-def biv(cache_root) -> geo.Geometry:
-    return geo.biv_ellipsoid(resolution="coarse", cache_dir=cache_root)
+def biv(biv_coarse) -> geo.Geometry:
+    return biv_coarse
 
 
 @pytest.fixture(scope="module")
-def lv(cache_root) -> geo.Geometry:
-    return geo.lv_ellipsoid(resolution="coarse", cache_dir=cache_root)
+def lv(lv_coarse) -> geo.Geometry:
+    return lv_coarse
 
 
 @pytest.fixture(scope="module")

@@ -30,19 +30,15 @@ LV = G.LVParameters()
 # --------------------------------------------------------------------------------------------------------------
 # fixtures
 # --------------------------------------------------------------------------------------------------------------
+# lv_fine: the session fixture of conftest.py
 @pytest.fixture(scope="module")
-def lv():
-    return G.lv_ellipsoid(resolution="default")
-
-
-@pytest.fixture(scope="module")
-def lv_fine():
-    return G.lv_ellipsoid(resolution="fine")
+def lv(lv_default):
+    return lv_default
 
 
 @pytest.fixture(scope="module")
-def biv():
-    return G.biv_ellipsoid(resolution="default")
+def biv(biv_default):
+    return biv_default
 
 
 @pytest.fixture(scope="module")

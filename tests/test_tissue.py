@@ -21,22 +21,20 @@ LV = G.LVParameters()
 SPHEROIDS = (LV.r_short_endo, LV.r_long_endo, LV.r_short_epi, LV.r_long_epi)
 
 
+# the meshes are the session fixtures of conftest.py; here each comes with its fibres
 @pytest.fixture(scope="module")
-def lv():
-    g = G.lv_ellipsoid(resolution="default")
-    return g, compute_fibers(g)
-
-
-@pytest.fixture(scope="module")
-def lv_fine():
-    g = G.lv_ellipsoid(resolution="fine")
-    return g, compute_fibers(g)
+def lv(lv_default):
+    return lv_default, compute_fibers(lv_default)
 
 
 @pytest.fixture(scope="module")
-def biv():
-    g = G.biv_ellipsoid(resolution="default")
-    return g, compute_fibers(g)
+def lv_fine(lv_fine):  # conftest's lv_fine mesh, overridden in this file by (mesh, fibres)
+    return lv_fine, compute_fibers(lv_fine)
+
+
+@pytest.fixture(scope="module")
+def biv(biv_default):
+    return biv_default, compute_fibers(biv_default)
 
 
 def centre_of(g):
