@@ -277,7 +277,8 @@ def test_biv_cavity_volumes(biv):
 def test_generation_is_deterministic():
     a = geo.lv_ellipsoid(geo.LVParameters.land2015(), resolution="coarse", cache_dir=False)
     b = geo.lv_ellipsoid(geo.LVParameters.land2015(), resolution="coarse", cache_dir=False)
-    assert a.mesh_hash == b.mesh_hash
+    # (the mesh hash is of the parameters and the resolution, equal by construction: compare the meshes)
+    assert {n: a.facet_count(n) for n in a.markers} == {n: b.facet_count(n) for n in b.markers}
     xa, xb = a.mesh.geometry.x, b.mesh.geometry.x
     assert len(xa) == len(xb)
     if MPI.COMM_WORLD.size == 1:

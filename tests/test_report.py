@@ -256,9 +256,16 @@ def test_report_rebuild_from_results(results_dir):
     assert by["surface_restricts_filling"]["holds"] is True  # EDV 181 < 185 mL
     assert by["fiber_order"]["holds"] is None
     text = path.read_text()
-    for needle in ("SolverError: Newton did not converge", "does not hold" if not all(
-            f["holds"] in (True, None) for f in findings["model"]) else "holds", "abc123", "metrics.csv"):
+    for needle in ("SolverError: Newton did not converge", "abc123", "metrics.csv"):
         assert needle in text
+    # each finding's row shows its own verdict first (this study), then the paper's
+    import html
+    import re
+
+    for f in findings["model"]:
+        row = next(r for r in text.split("<tr>") if html.escape(f["statement"]) in r)
+        verdicts = re.findall(r">(holds|does not hold|not checked)<", row)
+        assert verdicts and verdicts[0] == {True: "holds", False: "does not hold", None: "not checked"}[f["holds"]], row
     figs = out / "figures"
     for name in ("pv_baseline.png", "pv_activation.png", "pv_surface_acute.png", "metrics_vs_activation.png",
                  "recovery_vs_activation.png", "fiber_stretch_basic.png", "fiber_stretch_surface.png"):
