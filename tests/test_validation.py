@@ -15,7 +15,6 @@ from _meshes import gmsh_box
 from heartpatch.cli import app
 from heartpatch.errors import ConfigError, MeshError, MissingTagError
 
-
 # ==============================================================================================================
 # Malformed configurations: one message naming the field and what is allowed, exit code 2
 # ==============================================================================================================
