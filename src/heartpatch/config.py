@@ -335,3 +335,16 @@ def with_overrides(cfg: CaseConfig, overrides: dict, source: str = "options") ->
             node = node.setdefault(name, {})
         node[key] = value
     return validate(CaseConfig, data, source=source)
+
+
+def reject_unknown_names(section: str, given, allowed, what: str) -> None:
+    """ConfigError naming every key of ``given`` not in ``allowed``, each with a did-you-mean."""
+    unknown = sorted(set(given) - set(allowed))
+    if unknown:
+
+        def hint(name: str) -> str:
+            guess = closest(name, allowed)
+            return f" (did you mean '{guess}'?)" if guess else ""
+
+        names = "; ".join(f"'{k}'{hint(k)}" for k in unknown)
+        raise ConfigError(f"{section}: unknown {what} {names}; allowed: {', '.join(sorted(allowed))}")

@@ -1,6 +1,7 @@
-"""Assemble a heart model from a case: geometry -> fibers -> material fields -> solid problem.
+"""Assemble the model of a validated case: geometry -> fibers -> material fields -> solid problem, and the
+closed-loop circulation and activation it beats against.
 
-This is the one place where the pieces of SPEC 1-6 meet:
+This is the one place where the pieces of SPEC 1-7 meet:
 
 1. geometry (SPEC 1): the built-in idealized BiV, the LV ellipsoid, or a user's mesh;
 2. microstructure (SPEC 2): rule-based fibers e_f, e_s, e_n and the ventricle label;
@@ -9,7 +10,9 @@ This is the one place where the pieces of SPEC 1-6 meet:
    infarct's and patch's stiffness multipliers (SPEC 4, 5);
 4. active stress (SPEC 3, 6): ``alpha_LV(t)`` / ``alpha_RV(t)`` as constants per ventricle times the local
    activation fraction field;
-5. the solid problem (:class:`heartpatch.mechanics.CardiacMechanics`) and its Newton solver.
+5. the solid problem (:class:`heartpatch.mechanics.CardiacMechanics`) and its Newton solver;
+6. the closed-loop syspul circulation (SPEC 7) and the activation ``alpha_LV(t)``, ``alpha_RV(t)`` (SPEC 6)
+   of a coupled run: :func:`build_circulation`, :func:`build_activation`.
 """
 
 from __future__ import annotations
@@ -25,25 +28,34 @@ import dolfinx.fem as fem
 import ufl
 from mpi4py import MPI
 
-from heartpatch import constitutive
-from heartpatch.config import CaseConfig, FiberConfig, GeometryConfig, MaterialConfig, NumericsConfig
+from heartpatch import constitutive, patch_mesh
+from heartpatch.activation import ActivationTable, default_activation
+from heartpatch.circulation import SysPulModel, SysPulParameters, ValveLaw
+from heartpatch.config import (
+    CaseConfig,
+    FiberConfig,
+    GeometryConfig,
+    MaterialConfig,
+    NumericsConfig,
+    reject_unknown_names,
+)
 from heartpatch.errors import ConfigError
+from heartpatch.geometry import PARAMETER_CLASSES, biv_ellipsoid, load_mesh, lv_ellipsoid
 from heartpatch.mechanics import CardiacMechanics, GeneralizedAlpha
+from heartpatch.microstructure import REGION_RV, FiberAngles, compute_fibers, function_spaces
 from heartpatch.solver import BorderedNewton, NewtonOptions
-from heartpatch.validation import reject_unknown_names
+from heartpatch.tissue import build_tissue
 
 
 def build_geometry(cfg: GeometryConfig, comm=MPI.COMM_WORLD, cache_dir=None):
     """The geometry a ``[geometry]`` section asks for (SPEC 1)."""
-    from heartpatch import geometry as g
-
     if cfg.kind == "file":
-        return g.load_mesh(cfg.path, markers=cfg.markers, comm=comm)
-    cls = g.PARAMETER_CLASSES[cfg.kind]
+        return load_mesh(cfg.path, markers=cfg.markers, comm=comm)
+    cls = PARAMETER_CLASSES[cfg.kind]
     reject_unknown_names("geometry.parameters", cfg.parameters, [f.name for f in dataclasses.fields(cls)],
                          f"{cfg.kind} parameter")  # fmt: skip
     params = cls(**cfg.parameters)
-    builder = g.biv_ellipsoid if cfg.kind == "biv" else g.lv_ellipsoid
+    builder = biv_ellipsoid if cfg.kind == "biv" else lv_ellipsoid
     return builder(params, resolution=cfg.resolution, comm=comm, cache_dir=cache_dir)
 
 
@@ -54,9 +66,7 @@ def build_microstructure(geometry, cfg: FiberConfig, quadrature_degree: int = 4)
     ``F = I`` only where ``e_f, e_s, e_n`` are exactly orthonormal (``I_ff = 1``, ``I_fs = 0``), which
     interpolated P1 fields are not between nodes.
     """
-    from heartpatch import microstructure as ms
-
-    angles = ms.FiberAngles(
+    angles = FiberAngles(
         alpha_endo_lv=cfg.lv_endo,
         alpha_epi_lv=cfg.lv_epi,
         alpha_endo_rv=cfg.rv_endo,
@@ -67,7 +77,7 @@ def build_microstructure(geometry, cfg: FiberConfig, quadrature_degree: int = 4)
         beta_epi_rv=cfg.sheet_epi,
     )
     space = f"Q{quadrature_degree}" if cfg.space == "quadrature" else cfg.space
-    return ms.compute_fibers(geometry, angles=angles, space=space)
+    return compute_fibers(geometry, angles=angles, space=space)
 
 
 def rv_indicator(geometry, microstructure) -> fem.Function:
@@ -75,8 +85,6 @@ def rv_indicator(geometry, microstructure) -> fem.Function:
 
     The septum belongs to the LV (it is LV myocardium in the idealized BiV and carries the LV's material).
     """
-    from heartpatch.microstructure import REGION_RV
-
     V0 = fem.functionspace(geometry.mesh, ("DG", 0))
     chi = fem.Function(V0, name="rv_indicator")
     chi.interpolate(microstructure.region)
@@ -140,8 +148,6 @@ def fibers_in_space(ms, space: str):
     Vectors are evaluated at the new space's points, then ``e_f`` normalised, ``e_s`` Gram-Schmidt
     orthogonalised against it and ``e_n = e_f x e_s``, so the frame is exactly orthonormal at those points.
     """
-    from heartpatch.microstructure import function_spaces
-
     if ms.space == space:
         return ms
     Vv, Vs = function_spaces(ms.mesh, space)
@@ -171,9 +177,6 @@ def build_anatomy(case: CaseConfig, comm=MPI.COMM_WORLD, cache_dir=None):
 
     Returns ``(geometry, microstructure, tissue)``; ``tissue`` is None for a healthy heart.
     """
-    from heartpatch import patch_mesh
-    from heartpatch.tissue import build_tissue
-
     qdeg = case.numerics.quadrature_degree
     geo = build_geometry(case.geometry, comm, cache_dir=cache_dir)
     infarct, patch = case.infarct, case.patch
@@ -274,6 +277,25 @@ def build_heart(
     solver = BorderedNewton(mech, options)
     S_a_ff = ufl.inner(S_a * e_f, e_f) if active_law is not None else ufl.as_ufl(0.0)
     return HeartModel(case, geo, ms, tissue, mech, solver, alpha, fields, S_a_ff)
+
+
+def circulation_parameters(case: CaseConfig) -> SysPulParameters:
+    """The syspul parameters of ``[circulation]``: the defaults of SPEC 7 with the case's overrides."""
+    return SysPulParameters.from_dict(case.circulation.parameters)
+
+
+def build_circulation(case: CaseConfig) -> SysPulModel:
+    """The coupled-mode syspul model of ``[circulation]`` (SPEC 7): the 3D ventricles give its p_v, V_v."""
+    valve = ValveLaw(kind=case.circulation.valve, eps=case.circulation.valve_eps)
+    return SysPulModel(params=circulation_parameters(case), valve=valve, ventricles="coupled")
+
+
+def build_activation(case: CaseConfig, params: SysPulParameters) -> ActivationTable:
+    """alpha_LV(t), alpha_RV(t) of ``[activation]`` (SPEC 6): a calibrated table or the documented default twitch."""
+    a = case.activation
+    if a.table is not None:
+        return ActivationTable.read_csv(a.table, T=params.T)
+    return default_activation(a.alpha_max_lv, a.alpha_max_rv, params.t_ed, params.t_es, params.T)
 
 
 def cell_average(expr, mesh, quadrature_degree: int, name: str) -> tuple[fem.Function, Callable[[], None]]:

@@ -31,9 +31,17 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
+from mpi4py import MPI
 
-from heartpatch.config import CaseConfig, closest
-from heartpatch.errors import ConfigError, HeartpatchError, MeshError
+from heartpatch import constitutive
+from heartpatch import geometry as g
+from heartpatch import patch_mesh as pm
+from heartpatch.activation import ActivationTable, default_activation
+from heartpatch.checkpoint import inspect_checkpoint
+from heartpatch.circulation import SysPulParameters
+from heartpatch.config import CaseConfig, reject_unknown_names
+from heartpatch.errors import ConfigError, HeartpatchError, MeshError, MissingTagError
+from heartpatch.heart import circulation_parameters
 
 Purpose = Literal["run", "inflate"]
 
@@ -87,16 +95,16 @@ class CaseCheck:
     def summary(self) -> list[tuple[str, str]]:
         """(section, one-line description) pairs of the validated case, for ``heartpatch check``."""
         c = self.case
-        g = c.geometry
+        geo = c.geometry
         rows = []
-        if g.kind == "file":
+        if geo.kind == "file":
             m = self.mesh or {}
             tags = ", ".join(m.get("tags", [])) or "not read"
-            rows.append(("geometry", f"mesh {g.path}: {m.get('cells', '?')} tetrahedra, {m.get('vertices', '?')} "
+            rows.append(("geometry", f"mesh {geo.path}: {m.get('cells', '?')} tetrahedra, {m.get('vertices', '?')} "
                                      f"vertices; tags {tags}; sha256 {str(self.mesh_hash)[:12]}"))  # fmt: skip
         else:
-            over = ", ".join(f"{k} = {v:g} mm" for k, v in g.parameters.items()) or "defaults"
-            rows.append(("geometry", f"built-in {g.kind}, {g.resolution} mesh; parameters: {over}; "
+            over = ", ".join(f"{k} = {v:g} mm" for k, v in geo.parameters.items()) or "defaults"
+            rows.append(("geometry", f"built-in {geo.kind}, {geo.resolution} mesh; parameters: {over}; "
                                      f"mesh hash {str(self.mesh_hash)[:12]}"))  # fmt: skip
         m = c.material
         rows.append(("material", f"{m.law}; LV x{m.linear_scale:g}, RV x{m.rv_scale:g}, exponential "
@@ -144,27 +152,12 @@ class CaseCheck:
 
 
 # ----------------------------------------------------------------------------------------------------------
-def _hint(name: str, allowed) -> str:
-    guess = closest(name, allowed)
-    return f" (did you mean '{guess}'?)" if guess else ""
-
-
-def reject_unknown_names(section: str, given, allowed, what: str) -> None:
-    """ConfigError naming every key of ``given`` not in ``allowed``, each with a did-you-mean."""
-    unknown = sorted(set(given) - set(allowed))
-    if unknown:
-        names = "; ".join(f"'{k}'{_hint(k, allowed)}" for k in unknown)
-        raise ConfigError(f"{section}: unknown {what} {names}; allowed: {', '.join(sorted(allowed))}")
-
-
 def check_circulation(case: CaseConfig):
     """The ``[circulation]`` parameters as :class:`~heartpatch.circulation.SysPulParameters` (SPEC 7)."""
-    from heartpatch.circulation import SysPulParameters
-
     allowed = [f.name for f in dataclasses.fields(SysPulParameters)]
     reject_unknown_names("circulation.parameters", case.circulation.parameters, allowed, "parameter")
     try:
-        P = SysPulParameters.from_dict(case.circulation.parameters)
+        P = circulation_parameters(case)
     except ConfigError as exc:
         raise ConfigError(f"circulation.parameters: {exc}") from None
     if not T_RANGE[0] <= P.T <= T_RANGE[1]:
@@ -199,8 +192,6 @@ def check_heartbeat(case: CaseConfig, P) -> None:
 
 def check_activation(case: CaseConfig, P, ventricles: tuple[str, ...] = ("LV", "RV")):
     """alpha_LV(t), alpha_RV(t) of ``[activation]`` as an :class:`~heartpatch.activation.ActivationTable`."""
-    from heartpatch.activation import ActivationTable, default_activation
-
     a = case.activation
     if a.table is None:
         return default_activation(a.alpha_max_lv, a.alpha_max_rv, P.t_ed, P.t_es, P.T)
@@ -239,8 +230,6 @@ def check_activation(case: CaseConfig, P, ventricles: tuple[str, ...] = ("LV", "
 
 def check_material(case: CaseConfig) -> None:
     """The parameters of a verification law (the paper's law takes its coefficients under [material])."""
-    from heartpatch import constitutive
-
     m = case.material
     if m.law == "nordsletten2021":
         if m.parameters:
@@ -261,8 +250,6 @@ def check_material(case: CaseConfig) -> None:
 
 def check_geometry(case: CaseConfig):
     """Parameters and mesh hash of a built-in heart (None, None for a user's mesh), without meshing."""
-    from heartpatch import geometry as g
-
     geo = case.geometry
     if geo.kind == "file":
         if geo.parameters:
@@ -347,8 +334,6 @@ def _on_lv_epicardium(params, centre, what: str) -> tuple[float, float]:
 
 
 def _default_centre(params) -> np.ndarray:
-    from heartpatch import geometry as g
-
     marks = g._biv_landmarks(params) if params.kind == "biv" else g._lv_landmarks(params)
     return np.asarray(marks["lv_free_wall_mid"], dtype=float)
 
@@ -375,8 +360,6 @@ def check_tissue_analytic(case: CaseConfig, params) -> None:
 # --- a user's mesh ------------------------------------------------------------------------------------------
 def check_user_mesh(case: CaseConfig, purpose: str, comm) -> tuple[Any, str]:
     """Read and validate the mesh of ``geometry.kind = 'file'`` and check the tags the case needs."""
-    from heartpatch import geometry as g
-
     geo = case.geometry
     mesh = g.load_mesh(geo.path, markers=geo.markers, comm=comm)  # MeshError: format, inverted, degenerate
     needed = list(NEEDED_TAGS[purpose])
@@ -384,8 +367,6 @@ def check_user_mesh(case: CaseConfig, purpose: str, comm) -> tuple[Any, str]:
         i = case.inflation
         if i.rv_pressure_mmHg is not None or i.rv_volume_mL is not None:
             needed.append("RV_ENDO")
-    from heartpatch.errors import MissingTagError
-
     for tag in needed:
         if tag not in mesh.markers:
             raise MissingTagError(tag, mesh.markers, f"geometry.path {geo.path}", NEEDED_BY[purpose])
@@ -398,8 +379,6 @@ def check_user_mesh(case: CaseConfig, purpose: str, comm) -> tuple[Any, str]:
 
 def check_tissue_on_mesh(case: CaseConfig, geometry) -> None:
     """Infarct and patch on a user's mesh: as :mod:`heartpatch.tissue` does it, before fibers are computed."""
-    from heartpatch import patch_mesh as pm
-
     inf, patch = case.infarct, case.patch
     if inf is None:
         return
@@ -409,14 +388,12 @@ def check_tissue_on_mesh(case: CaseConfig, geometry) -> None:
     d = pm.wall_distance(arrays, geometry.markers, wp, inf.distance, reach=inf.border_radius)
     pm.check_inside_heart(arrays, geometry.markers, d, inf.border_radius, "infarct.border_radius")
     if patch is not None and patch.kind == "surface":
-        g = pm.wall_distance(arrays, geometry.markers, wp, "geodesic", reach=patch.radius)
-        pm.check_inside_heart(arrays, geometry.markers, g, patch.radius, "patch.radius")
+        geodesic = pm.wall_distance(arrays, geometry.markers, wp, "geodesic", reach=patch.radius)
+        pm.check_inside_heart(arrays, geometry.markers, geodesic, patch.radius, "patch.radius")
 
 
 def check_restart(case: CaseConfig, path, mesh_hash: str | None = None):
     """The ``--restart`` checkpoint: present, a checkpoint, of a cycle end, and made for this case's heart."""
-    from heartpatch.checkpoint import inspect_checkpoint
-
     try:
         info = inspect_checkpoint(path)
     except ConfigError as exc:
@@ -489,8 +466,6 @@ def validate_case(
     if purpose not in ("run", "inflate"):
         raise ValueError(f"purpose must be 'run' or 'inflate', not {purpose!r}")
     if comm is None:
-        from mpi4py import MPI
-
         comm = MPI.COMM_WORLD
     check = CaseCheck(case, purpose)
     problems: list[HeartpatchError] = []
@@ -527,10 +502,8 @@ def validate_case(
                 }
                 attempt(lambda: check_tissue_on_mesh(case, mesh))
         else:
-            from heartpatch.geometry import file_hash
-
             path = Path(case.geometry.path)
-            check.mesh_hash = file_hash(path) if path.is_file() else None
+            check.mesh_hash = g.file_hash(path) if path.is_file() else None
     if restart is not None:
         if purpose != "run":
             problems.append(ConfigError("--restart applies to heartpatch run only"))
