@@ -34,9 +34,9 @@ def worker(args) -> None:
 
     from heartpatch.calibration import default_calibration_dir
     from heartpatch.config import load_case, with_overrides
-    from heartpatch.heart import build_heart
+    from heartpatch.heart import build_activation, build_circulation, build_heart
     from heartpatch.heartbeat import CoupledHeartbeat, TimeStepping
-    from heartpatch.study_runs import build_activation, build_circulation, cycle_metrics, heartbeat_traces
+    from heartpatch.run import cycle_metrics, heartbeat_traces
 
     comm = MPI.COMM_WORLD
     cfg = with_overrides(load_case(default_calibration_dir() / "healthy.toml"),

@@ -162,7 +162,7 @@ def test_coupled_run_with_the_tables_reproduces_the_targets(calibrated, tmp_path
     """run_case with [activation] table = the calibrated table, started from the calibrated state, reproduces the
     target pressures and volumes within 2 % over a cycle (max_t |x - x*| / max_t |x*|), although it takes 20 ms
     steps in diastole where the targets were sampled every 10 ms."""
-    from heartpatch.study_runs import run_case
+    from heartpatch.run import run_case
 
     cfg, out, record = calibrated
     targets = np.genfromtxt(out / "targets.csv", delimiter=",", names=True)

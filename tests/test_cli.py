@@ -28,6 +28,15 @@ def test_help_lists_the_commands():
         assert cmd in result.output
 
 
+def test_command_table_is_what_the_program_offers():
+    """cli.COMMANDS names every subcommand: nothing registered outside it, nothing in it unregistered."""
+    import typer.main
+
+    from heartpatch.cli import COMMANDS
+
+    assert set(typer.main.get_command(app).commands) == set(COMMANDS)
+
+
 def test_inflate_writes_pv_curve_fields_and_provenance(tmp_path):
     out = tmp_path / "inf"
     result = invoke("inflate", "--lv-pressure", "4", "--rv-pressure", "2", "--steps", "2", "--resolution", "coarse",

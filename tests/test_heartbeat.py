@@ -8,10 +8,10 @@ import pytest
 from heartpatch.circulation import V_V_L, V_V_R
 from heartpatch.config import CaseConfig
 from heartpatch.errors import ConfigError, SolverError
-from heartpatch.heart import build_heart
+from heartpatch.heart import build_activation, build_circulation, build_heart
 from heartpatch.heartbeat import CoupledHeartbeat, TimeStepping, corrected_fixed_point
 from heartpatch.mechanics import GeneralizedAlpha
-from heartpatch.study_runs import build_activation, build_circulation, cycle_metrics, heartbeat_traces
+from heartpatch.run import cycle_metrics, heartbeat_traces
 from heartpatch.units import KPA_TO_MMHG
 
 #: a cheap but real beat: coarse BiV, P1, large steps

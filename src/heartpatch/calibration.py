@@ -1288,7 +1288,7 @@ def check_coupled_reproduction(cfg: CaseConfig, table: Path, checkpoint: Path, t
     """One coupled cycle (``run_case``) from ``checkpoint`` with the alpha ``table``; its errors against ``targets``
     (:func:`trace_errors`) and its traces."""
     from heartpatch.config import with_overrides
-    from heartpatch.study_runs import run_case
+    from heartpatch.run import run_case
 
     overrides = {"activation.table": str(table), "heartbeat.max_cycles": 1, "heartbeat.min_cycles": 1}
     run_case(with_overrides(cfg, overrides, "coupled check"), out, comm=comm, restart=checkpoint)

@@ -1,6 +1,8 @@
 """The ``heartpatch`` command-line program.
 
-Each subcommand lives in :mod:`heartpatch.commands` (one module each) and is registered here. User errors
+Each subcommand lives in :mod:`heartpatch.commands` (one module each, with ``register(app)``) and is listed in
+:data:`COMMANDS` here; the commands import the compute modules (DOLFINx, MPI) inside their functions, so that
+``heartpatch --help`` stays quick. User errors
 (:class:`heartpatch.errors.HeartpatchError`, and files that cannot be read or written) are printed as one
 ``error: ...`` line on stderr with a non-zero exit code (2 bad input, 3 solver failure; see
 :mod:`heartpatch.errors`); ``--debug`` shows the traceback as well. The handling lives in :func:`run`, the
@@ -10,14 +12,15 @@ program's entry point; under ``typer.testing.CliRunner`` the exception itself is
 
 from __future__ import annotations
 
-import importlib
-import pkgutil
 import sys
 import traceback
+from types import ModuleType
 
 import typer
 
 from heartpatch import __version__
+from heartpatch.commands import calibrate, check, circulation, inflate, mesh, report, show, study
+from heartpatch.commands import run as run_command
 from heartpatch.errors import HeartpatchError
 
 #: exit code for files that cannot be read or written (as bad input)
@@ -58,18 +61,21 @@ def main(
     _DEBUG["on"] = debug
 
 
-def _register_commands() -> None:
-    """Import every module of :mod:`heartpatch.commands`; each calls ``register(app)``."""
-    from heartpatch import commands
+#: every subcommand of the program and the module that registers it, in the order ``--help`` lists them
+COMMANDS: dict[str, ModuleType] = {
+    "calibrate": calibrate,
+    "check": check,
+    "circulation": circulation,
+    "inflate": inflate,
+    "mesh": mesh,
+    "report": report,
+    "run": run_command,
+    "show": show,
+    "study": study,
+}
 
-    for info in sorted(pkgutil.iter_modules(commands.__path__), key=lambda i: i.name):
-        if info.name.startswith("_"):
-            continue
-        module = importlib.import_module(f"heartpatch.commands.{info.name}")
-        module.register(app)
-
-
-_register_commands()
+for _module in COMMANDS.values():
+    _module.register(app)
 
 
 def run() -> None:

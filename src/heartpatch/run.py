@@ -1,22 +1,48 @@
-"""Drivers that turn a validated case into files: passive inflation (and, later, coupled runs).
+"""The run pipeline: a validated case in, result files out (passive inflation, the coupled heartbeat).
 
-Each driver builds the heart (:func:`heartpatch.heart.build_heart`), runs it with rich progress output on rank 0,
-and writes its results atomically with a provenance record (:mod:`heartpatch.output`).
+Each driver builds the model of the case (:mod:`heartpatch.heart`), runs it with rich progress output on rank 0,
+and writes its results atomically with a provenance record (:mod:`heartpatch.output`). A coupled run
+(:func:`run_case`) goes top-down through four steps:
+
+1. :func:`prepare_run`: heart, circulation, activation and time stepping; resume, restart or a fresh start
+   -> a :class:`RunState`;
+2. :func:`beat`: cycles until periodic, with progress, the 3D fields at the output times (:class:`CycleFields`)
+   and a checkpoint per cycle (a failure leaves its files, :func:`record_failure`);
+3. :func:`collect`: traces, SPEC 9 metrics of the last cycle and the summary -> a :class:`RunResult`;
+4. :func:`write`: ``traces.csv``, ``pv_loops.png``, ``metrics.json``.
+
+Every file of a coupled run is named and formatted by :class:`heartpatch.rundir.RunDirectory`.
 """
 
 from __future__ import annotations
 
-import shutil
+import hashlib
+import json
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from mpi4py import MPI
 
+import heartpatch
 from heartpatch.config import CaseConfig
 from heartpatch.errors import SolverError
+from heartpatch.heart import (
+    HeartModel,
+    build_activation,
+    build_circulation,
+    build_heart,
+    cell_average,
+    lambda_f_function,
+)
+from heartpatch.heartbeat import CoupledHeartbeat, TimeStepping
+from heartpatch.inflation import inflate, inflate_to_volume
+from heartpatch.mechanics import GeneralizedAlpha
+from heartpatch.metrics import ventricle_metrics
 from heartpatch.output import FieldWriter, atomic_write_json, provenance, save_figure, write_snapshot_vtu
+from heartpatch.rundir import RunDirectory
 from heartpatch.units import KPA_TO_MMHG, ML_TO_MM3, MM3_TO_ML, MMHG_TO_KPA
 
 
@@ -50,9 +76,6 @@ def plot_pv_curves(result, path: Path) -> Path:
 def run_inflation(cfg: CaseConfig, out: str | Path, comm=MPI.COMM_WORLD) -> dict:
     """Passive inflation of the case's heart (SPEC 1-3); returns the summary written to ``out/summary.json``."""
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
-
-    from heartpatch.heart import build_heart, lambda_f_function
-    from heartpatch.inflation import inflate, inflate_to_volume
 
     out = Path(out)
     if comm.rank == 0:
@@ -140,25 +163,20 @@ def run_inflation(cfg: CaseConfig, out: str | Path, comm=MPI.COMM_WORLD) -> dict
 
 
 # --------------------------------------------------------------------------------------------------------------
-# coupled heartbeat
+# coupled heartbeat: run_case = prepare_run -> beat -> collect -> write
 # --------------------------------------------------------------------------------------------------------------
-def build_circulation(cfg: CaseConfig):
-    """The coupled-mode syspul model of ``[circulation]`` (SPEC 7)."""
-    from heartpatch.circulation import SysPulModel, SysPulParameters, ValveLaw
+def case_hash(cfg: CaseConfig) -> str:
+    """Hash of everything in a case that changes its physics (not the cycle budget or output times).
 
-    params = SysPulParameters.from_dict(cfg.circulation.parameters)
-    valve = ValveLaw(kind=cfg.circulation.valve, eps=cfg.circulation.valve_eps)
-    return SysPulModel(params=params, valve=valve, ventricles="coupled")
-
-
-def build_activation(cfg: CaseConfig, params):
-    """alpha_LV(t), alpha_RV(t) of ``[activation]``: a calibrated table or the documented default twitch."""
-    from heartpatch.activation import ActivationTable, default_activation
-
-    a = cfg.activation
-    if a.table is not None:
-        return ActivationTable.read_csv(a.table, T=params.T)
-    return default_activation(a.alpha_max_lv, a.alpha_max_rv, params.t_ed, params.t_es, params.T)
+    ``heartbeat.dt_min`` is left out too: it only decides when the step cut-back gives up, never the steps
+    taken before, so a run that failed can be resumed from its last checkpoint with a smaller ``dt_min``.
+    """
+    data = cfg.model_dump(mode="json")
+    for key in ("max_cycles", "min_cycles", "output_times", "dt_min"):
+        data["heartbeat"].pop(key, None)
+    data.pop("name", None)
+    text = json.dumps({"case": data, "version": heartpatch.__version__}, sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
 def heartbeat_traces(hb) -> dict[str, np.ndarray]:
@@ -182,49 +200,8 @@ def heartbeat_traces(hb) -> dict[str, np.ndarray]:
     return traces
 
 
-def write_traces_csv(traces: dict[str, np.ndarray], path: Path) -> Path:
-    """Traces in reported units: pressures mmHg, volumes mL, flows mL/s, alpha kPa, time s."""
-    cols, data = [], []
-    for k, v in traces.items():
-        if k == "t":
-            cols.append("t_s"), data.append(v)
-        elif k.startswith("p_"):
-            cols.append(f"{k}_mmHg"), data.append(v * KPA_TO_MMHG)
-        elif k.startswith("V_") or k == "blood_volume":
-            cols.append(f"{k}_mL"), data.append(v * MM3_TO_ML)
-        elif k.startswith("q_"):
-            cols.append(f"{k}_mL_per_s"), data.append(v * MM3_TO_ML)
-        else:
-            cols.append(f"{k}_kPa"), data.append(v)
-    from heartpatch.output import atomic_write_text
-
-    arr = np.column_stack(data)
-    lines = [",".join(cols)] + [",".join(f"{x:.8g}" for x in row) for row in arr]
-    return atomic_write_text(path, "\n".join(lines) + "\n")
-
-
-def plot_pv_loops(traces: dict[str, np.ndarray], sl: slice, path: Path, title: str = "") -> Path:
-    """LV and RV pressure-volume loops of the cycle ``sl`` (mL, mmHg)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, 2, figsize=(9, 4))
-    for ax, c in zip(axes, ("LV", "RV"), strict=True):
-        ax.plot(traces[f"V_{c}"][sl] * MM3_TO_ML, traces[f"p_{c}"][sl] * KPA_TO_MMHG, "-", lw=1.8)
-        ax.set_xlabel(f"{c} volume [mL]")
-        ax.set_ylabel(f"{c} pressure [mmHg]")
-        ax.grid(alpha=0.3)
-        ax.set_title(f"{c} {title}".strip())
-    fig.tight_layout()
-    return save_figure(fig, path)
-
-
 def cycle_metrics(traces: dict[str, np.ndarray], sl: slice) -> dict:
     """SPEC 9 metrics per ventricle over the cycle ``sl`` (valve-event definition of ED and ES)."""
-    from heartpatch.metrics import ventricle_metrics
-
     t = traces["t"][sl]
     inflow = {"LV": "q_mv", "RV": "q_tv"}
     outflow = {"LV": "q_av", "RV": "q_pv"}
@@ -237,100 +214,67 @@ def cycle_metrics(traces: dict[str, np.ndarray], sl: slice) -> dict:
     return out
 
 
-def case_hash(cfg: CaseConfig) -> str:
-    """Hash of everything in a case that changes its physics (not the cycle budget or output times).
-
-    ``heartbeat.dt_min`` is left out too: it only decides when the step cut-back gives up, never the steps
-    taken before, so a run that failed can be resumed from its last checkpoint with a smaller ``dt_min``.
-    """
-    import hashlib
-    import json
-
-    import heartpatch
-
-    data = cfg.model_dump(mode="json")
-    for key in ("max_cycles", "min_cycles", "output_times", "dt_min"):
-        data["heartbeat"].pop(key, None)
-    data.pop("name", None)
-    text = json.dumps({"case": data, "version": heartpatch.__version__}, sort_keys=True)
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
-
-
-#: what a failed run leaves in its output directory (see :func:`record_failure`)
-FAILURE_FILES = ("failure.json", "failed_state.npz", "failed_traces.csv")
-#: the results of a finished run
-RESULT_FILES = ("metrics.json", "traces.csv", "pv_loops.png")
-
-
-def _prepare_output(out: Path, resumed: bool) -> None:
-    """Clear what a killed writer left (hidden temporaries) and, for a fresh start, another run's results."""
-    from heartpatch.checkpoint import remove_temporaries
-
-    remove_temporaries(out)
-    remove_temporaries(out / "fields")
-    if not resumed:
-        for name in RESULT_FILES + FAILURE_FILES:
-            (out / name).unlink(missing_ok=True)
-        for old in (out / "fields").glob("cycle*_*.bp"):
-            shutil.rmtree(old, ignore_errors=True)
-        for old in (out / "fields").glob("cycle*_*.vtu"):
-            old.unlink()
-
-
-def record_failure(hb, cfg: CaseConfig, out: Path, exc: SolverError, chash: str, heart, comm) -> SolverError:
-    """Save what a failed heartbeat leaves for diagnosis and restart; return the error to raise.
-
-    Writes ``failed_state.npz`` (the last converged state, within the cycle: the heartbeat restores it before
-    it gives up), ``failed_traces.csv`` (every step up to it) and ``failure.json`` (where it failed: cycle,
-    time, phase; the message; provenance). ``checkpoint.npz``, the end of the last finished cycle, is kept:
-    the run resumes from it (e.g. after lowering ``heartbeat.dt_min``, which does not change the case hash).
-    """
-    r = hb.result
-    ckpt = out / "checkpoint.npz"
-    where = {"cycle": len(r.cycle_start_index), "t": hb.t, "phase": hb.phase(hb.t)}
-    hb.save(out / "failed_state.npz", case_hash=chash, cycle_end=False, failure=str(exc),
-            mesh_hash=heart.geometry.mesh_hash, degree=heart.mechanics.degree)  # fmt: skip
-    from heartpatch.checkpoint import read_state
-
-    done = read_state(ckpt).get("cycles_done") if ckpt.is_file() else None
-    if comm.rank == 0:
-        write_traces_csv(heartbeat_traces(hb), out / "failed_traces.csv")
-        atomic_write_json(out / "failure.json", {
-            "name": cfg.name, "status": "failed", "error": str(exc), "error_type": type(exc).__name__,
-            "last_good_state": where, "step_cuts": r.step_cuts,
-            "checkpoint": {"file": ckpt.name, "cycles_done": done} if done is not None else None,
-            "provenance": provenance(cfg, heart.geometry.mesh_hash, comm),
-        })  # fmt: skip
-    resume = (f"; resume from {ckpt} (after cycle {done}) e.g. with a smaller heartbeat.dt_min" if done
-              else "; no cycle finished, so a re-run starts from the beginning")  # fmt: skip
-    return type(exc)(
-        f"{exc}. Last good state (cycle {where['cycle']}, t = {where['t']:.4f} s, {where['phase']}) saved to "
-        f"{out / 'failed_state.npz'}{resume}"
-    )
-
-
 def run_case(cfg: CaseConfig, out: str | Path, comm=MPI.COMM_WORLD, restart: str | Path | None = None,
              resume: bool = True, progress: Callable[[int, float, str], None] | None = None) -> dict:  # fmt: skip
     """One coupled case (SPEC 7): cycles until periodic, then metrics, traces, PV loops and 3D fields.
 
-    Writes in ``out``: ``metrics.json`` (last cycle, with provenance), ``traces.csv`` (every step of every
-    cycle), ``pv_loops.png``, ``fields/*.bp`` (displacement, lambda_f, active stress at
-    ``heartbeat.output_times`` of the last cycle) and ``checkpoint.npz`` (end of the last finished cycle).
+    Writes in ``out`` (:class:`~heartpatch.rundir.RunDirectory`): ``metrics.json`` (last cycle, with
+    provenance), ``traces.csv`` (every step of every cycle), ``pv_loops.png``, ``fields/`` (displacement,
+    lambda_f, active stress at ``heartbeat.output_times`` of the last cycle) and ``checkpoint.npz`` (end of the
+    last finished cycle).
 
     ``restart``: start from another run's checkpoint (e.g. a periodic healthy beat). ``resume``: if ``out``
     already holds a checkpoint of this same case (same :func:`case_hash`), continue it: a run killed at any
     point loses at most the cycle in progress. ``progress(k, t, phase)`` is called after every step (cycle index
     ``k`` from 0, time ``t`` in s, phase label), e.g. by the study runner for its progress display.
     """
-    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+    run = prepare_run(cfg, out, comm, restart=restart, resume=resume)
+    beat(run, progress)
+    result = collect(run)
+    write(run, result)
+    return result.summary
 
-    from heartpatch.heart import build_heart, cell_average, lambda_f_function
-    from heartpatch.heartbeat import CoupledHeartbeat, TimeStepping
-    from heartpatch.mechanics import GeneralizedAlpha
 
-    out = Path(out)
+@dataclass
+class RunState:
+    """A coupled run ready to beat: the model of the case, its heartbeat and where it writes (:func:`prepare_run`)."""
+
+    cfg: CaseConfig
+    rundir: RunDirectory
+    comm: object
+    console: object
+    heart: HeartModel
+    heartbeat: CoupledHeartbeat
+    activation: object
+    case_hash: str
+    resumed: bool
+
+    @property
+    def T(self) -> float:
+        """The cycle length (s)."""
+        return self.heartbeat.circ.params.T
+
+    @property
+    def dofs(self) -> int:
+        V = self.heart.mechanics.V
+        return V.dofmap.index_map.size_global * V.dofmap.index_map_bs
+
+    def save_checkpoint(self, path: Path, **state) -> None:
+        """The heartbeat's state with what identifies the case and its heart (for resume and restart checks)."""
+        self.heartbeat.save(path, case_hash=self.case_hash, mesh_hash=self.heart.geometry.mesh_hash,
+                            degree=self.heart.mechanics.degree, **state)  # fmt: skip
+
+
+def prepare_run(cfg: CaseConfig, out: str | Path, comm=MPI.COMM_WORLD, restart: str | Path | None = None,
+                resume: bool = True) -> RunState:  # fmt: skip
+    """Build the model of the case (heart, circulation, activation, time stepping) and decide where it starts.
+
+    It continues the checkpoint in ``out`` if that is of the same case (``resume``), else starts from the
+    ``restart`` checkpoint if given, else from rest; a fresh start clears an earlier run's results in ``out``.
+    """
+    rd = RunDirectory(out)
     if comm.rank == 0:
-        (out / "fields").mkdir(parents=True, exist_ok=True)
+        rd.create()
     comm.barrier()
     console = _console(comm)
     hbc = cfg.heartbeat
@@ -342,103 +286,172 @@ def run_case(cfg: CaseConfig, out: str | Path, comm=MPI.COMM_WORLD, restart: str
     activation = build_activation(cfg, circ.params)
     stepping = TimeStepping(hbc.dt_active, hbc.dt_passive, hbc.dt_min)
     hb = CoupledHeartbeat(heart.mechanics, heart.solver, heart.alpha, activation, circ, stepping)
-    T = circ.params.T
-    hb.stops = [f * T for f in hbc.output_times]
+    hb.stops = [f * circ.params.T for f in hbc.output_times]
     chash = case_hash(cfg)
-    ckpt = out / "checkpoint.npz"
     resumed = False
-    if resume and ckpt.is_file():
-        from heartpatch.checkpoint import read_state
-
-        if read_state(ckpt).get("case_hash") == chash:
-            hb.load(ckpt, resume=True)
-            resumed = True
-            console.print(f"resuming from {ckpt} after cycle {len(hb.result.cycle_start_index)}")
+    if resume and rd.has_checkpoint() and rd.checkpoint_state().get("case_hash") == chash:
+        hb.load(rd.checkpoint, resume=True)
+        resumed = True
+        console.print(f"resuming from {rd.checkpoint} after cycle {len(hb.result.cycle_start_index)}")
     if restart is not None and not resumed:
         hb.load(restart)
     if comm.rank == 0:
-        _prepare_output(out, resumed)
+        rd.prepare(resumed)
     comm.barrier()
+    run = RunState(cfg, rd, comm, console, heart, hb, activation, chash, resumed)
     mech = heart.mechanics
-    ndofs = mech.V.dofmap.index_map.size_global * mech.V.dofmap.index_map_bs
     console.print(
-        f"[bold]{cfg.name}[/]: {cfg.geometry.kind} heart ({cfg.geometry.resolution}), {ndofs} dofs (P{mech.degree}), "
+        f"[bold]{cfg.name}[/]: {cfg.geometry.kind} heart ({cfg.geometry.resolution}), {run.dofs} dofs (P{mech.degree}), "
         f"{hbc.mode}, built in {time.perf_counter() - t0:.1f} s; activation: {activation.source}"
     )
-    lam_f, update_lambda_f = lambda_f_function(heart)
-    # active stress S_a : e_f (x) e_f (kPa), cell averaged
-    S_a_ff, update_S_a = cell_average(heart.active_fiber_stress, heart.geometry.mesh, mech.quadrature_degree,
-                                      "active_stress")  # fmt: skip
+    return run
 
-    writers = {}
-    snapshot_cells = {"lambda_f": lam_f, "active_stress": S_a_ff}
-    if heart.tissue is not None:
-        snapshot_cells["region"] = heart.tissue.region
 
-    def on_step(k, t):
-        # fields at the output times of the current cycle
+class CycleFields:
+    """The 3D fields at the ``heartbeat.output_times`` of each cycle, as files of the run directory.
+
+    Per cycle: the displacement and the cellwise lambda_f and active stress ``S_a : e_f (x) e_f`` (kPa, cell
+    averages) as ParaView series, and at each output time the same state as one self-contained VTU (deformed
+    shape, lambda_f, S_a, regions): the report's fiber-stretch pictures read it, and ParaView opens it without
+    the ADIOS2 reader. Only the fields of the last finished cycle (and the one in progress) are kept.
+    """
+
+    def __init__(self, run: RunState):
+        self.run = run
+        heart, mech = run.heart, run.heart.mechanics
+        self.lambda_f, self._update_lambda_f = lambda_f_function(heart)
+        self.active_stress, self._update_active_stress = cell_average(
+            heart.active_fiber_stress, heart.geometry.mesh, mech.quadrature_degree, "active_stress"
+        )
+        self.snapshot_cells = {"lambda_f": self.lambda_f, "active_stress": self.active_stress}
+        if heart.tissue is not None:
+            self.snapshot_cells["region"] = heart.tissue.region
+        self.writers: dict[int, list[FieldWriter]] = {}
+
+    def _series(self, k: int) -> list[FieldWriter]:
+        if k not in self.writers:
+            rd, comm, u = self.run.rundir, self.run.comm, self.run.heart.mechanics.u
+            self.writers[k] = [
+                FieldWriter(comm, rd.field_series(k, "displacement"), [u]),
+                FieldWriter(comm, rd.field_series(k, "cellwise"), [self.lambda_f, self.active_stress]),
+            ]
+        return self.writers[k]
+
+    def step(self, k: int, t: float) -> None:
+        """After a step of cycle ``k`` to time ``t``: write the fields if ``t`` is an output time of the cycle."""
+        run = self.run
+        T = run.T
         tm = t - k * T
-        for f in hbc.output_times:
+        for f in run.cfg.heartbeat.output_times:
             if abs(tm - f * T) < 1e-9 or (f == 0.0 and abs(tm - T) < 1e-9):
-                if k not in writers:
-                    writers[k] = [
-                        FieldWriter(comm, out / "fields" / f"cycle{k:02d}_displacement.bp", [mech.u]),
-                        FieldWriter(comm, out / "fields" / f"cycle{k:02d}_cellwise.bp", [lam_f, S_a_ff]),
-                    ]  # fmt: skip
-                update_lambda_f()
-                update_S_a()
-                for w in writers[k]:
+                writers = self._series(k)
+                self._update_lambda_f()
+                self._update_active_stress()
+                for w in writers:
                     w.write(tm)
-                # the same state as one self-contained VTU (deformed shape, lambda_f, S_a, regions): the report's
-                # fiber-stretch pictures read it, and ParaView opens it without the ADIOS2 reader
-                write_snapshot_vtu(out / "fields" / f"cycle{k:02d}_{f:.3f}T.vtu", heart.geometry.mesh,
-                                   {"displacement": mech.u}, snapshot_cells, comm)  # fmt: skip
+                write_snapshot_vtu(run.rundir.snapshot(k, f), run.heart.geometry.mesh,
+                                   {"displacement": run.heart.mechanics.u}, self.snapshot_cells, run.comm)  # fmt: skip
 
+    def cycle_done(self, k: int) -> None:
+        """Cycle ``k`` finished: close and remove the fields of cycle ``k - 1`` (the last cycle's are kept)."""
+        for w in self.writers.pop(k - 1, []):
+            w.close()
+        if self.run.comm.rank == 0:
+            self.run.rundir.clear_cycle_fields(k - 1)
+
+    def close(self) -> None:
+        for writers in self.writers.values():
+            for w in writers:
+                w.close()
+
+
+def beat(run: RunState, progress: Callable[[int, float, str], None] | None = None) -> None:
+    """Beat until periodic (``heartbeat.periodicity_tol``) or ``heartbeat.max_cycles`` (SPEC 7).
+
+    A progress bar on rank 0 (and ``progress(k, t, phase)`` after every step), the 3D fields at the output times
+    (:class:`CycleFields`), a checkpoint at the end of every cycle. A :class:`SolverError` leaves the failure
+    files (:func:`record_failure`) and is raised with where the run can go on from.
+    """
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    hbc, hb, mech, T, console = run.cfg.heartbeat, run.heartbeat, run.heart.mechanics, run.T, run.console
+    fields = CycleFields(run)
     with Progress(
         TextColumn("[bold blue]cycle {task.fields[cycle]}"), BarColumn(), TextColumn("{task.fields[phase]}"),
         TextColumn("{task.fields[state]}"), TimeElapsedColumn(), console=console,
     ) as bar:  # fmt: skip
         task = bar.add_task("beat", total=T, cycle=1, phase="", state="")
 
-        def prog(k, t, phase):
+        def on_step(k, t, phase):
             p, V = mech.pressures(), mech.cavity_volumes()
             state = f"LV {p['LV'] * KPA_TO_MMHG:6.1f} mmHg {V['LV'] * MM3_TO_ML:6.1f} mL"
             bar.update(task, completed=t - k * T, cycle=k + 1, phase=phase, state=state)
             if progress is not None:
                 progress(k, t, phase)
-            on_step(k, t)
+            fields.step(k, t)
 
         def on_cycle(k):
-            for w in writers.pop(k - 1, []):
-                w.close()
-            if comm.rank == 0:  # keep the fields of the last finished cycle only
-                for old in (out / "fields").glob(f"cycle{k - 1:02d}_*.bp"):
-                    shutil.rmtree(old, ignore_errors=True)
-                for old in (out / "fields").glob(f"cycle{k - 1:02d}_*.vtu"):
-                    old.unlink(missing_ok=True)
-            hb.save(ckpt, case_hash=chash, cycle_end=True, mesh_hash=heart.geometry.mesh_hash, degree=mech.degree)
+            fields.cycle_done(k)
+            run.save_checkpoint(run.rundir.checkpoint, cycle_end=True)
             err = hb.result.periodicity_errors[-1]
             console.print(f"cycle {k + 1}: {hb.result.cycle_seconds[-1]:.1f} s, periodicity error {err:.2e}")
 
         try:
-            hb.run(max_cycles=hbc.max_cycles, tol=hbc.periodicity_tol, min_cycles=hbc.min_cycles, progress=prog,
+            hb.run(max_cycles=hbc.max_cycles, tol=hbc.periodicity_tol, min_cycles=hbc.min_cycles, progress=on_step,
                    on_cycle=on_cycle, prefit=hbc.prefit, accelerate=hbc.accelerate)  # fmt: skip
         except SolverError as exc:
-            for ws in writers.values():
-                for w in ws:
-                    w.close()
-            raise record_failure(hb, cfg, out, exc, chash, heart, comm) from exc
-    for ws in writers.values():
-        for w in ws:
-            w.close()
-    traces = heartbeat_traces(hb)
-    i0 = hb.result.cycle_start_index[-1]
-    sl = slice(i0, len(traces["t"]))
-    metrics = cycle_metrics(traces, sl)
+            fields.close()
+            raise record_failure(run, exc) from exc
+    fields.close()
+
+
+def record_failure(run: RunState, exc: SolverError) -> SolverError:
+    """Save what a failed heartbeat leaves for diagnosis and restart; return the error to raise.
+
+    Writes ``failed_state.npz`` (the last converged state, within the cycle: the heartbeat restores it before
+    it gives up), ``failed_traces.csv`` (every step up to it) and ``failure.json`` (where it failed: cycle,
+    time, phase; the message; provenance). ``checkpoint.npz``, the end of the last finished cycle, is kept:
+    the run resumes from it (e.g. after lowering ``heartbeat.dt_min``, which does not change the case hash).
+    """
+    hb, rd, cfg = run.heartbeat, run.rundir, run.cfg
     r = hb.result
+    where = {"cycle": len(r.cycle_start_index), "t": hb.t, "phase": hb.phase(hb.t)}
+    run.save_checkpoint(rd.failed_state, cycle_end=False, failure=str(exc))
+    done = rd.checkpoint_state().get("cycles_done")
+    if run.comm.rank == 0:
+        rd.write_traces(heartbeat_traces(hb), failed=True)
+        rd.write_failure({
+            "name": cfg.name, "status": "failed", "error": str(exc), "error_type": type(exc).__name__,
+            "last_good_state": where, "step_cuts": r.step_cuts,
+            "checkpoint": {"file": rd.checkpoint.name, "cycles_done": done} if done is not None else None,
+            "provenance": provenance(cfg, run.heart.geometry.mesh_hash, run.comm),
+        })  # fmt: skip
+    resume = (f"; resume from {rd.checkpoint} (after cycle {done}) e.g. with a smaller heartbeat.dt_min" if done
+              else "; no cycle finished, so a re-run starts from the beginning")  # fmt: skip
+    return type(exc)(
+        f"{exc}. Last good state (cycle {where['cycle']}, t = {where['t']:.4f} s, {where['phase']}) saved to "
+        f"{rd.failed_state}{resume}"
+    )
+
+
+@dataclass
+class RunResult:
+    """What a finished run reports: every trace (solver units), the samples of the last cycle, the summary."""
+
+    traces: dict[str, np.ndarray]
+    last_cycle: slice
+    summary: dict
+
+
+def collect(run: RunState) -> RunResult:
+    """The traces of the run and the summary of its last cycle: SPEC 9 metrics, periodicity, cost, provenance."""
+    hbc, r = run.cfg.heartbeat, run.heartbeat.result
+    traces = heartbeat_traces(run.heartbeat)
+    i0 = r.cycle_start_index[-1]
+    sl = slice(i0, len(traces["t"]))
     summary = {
-        "name": cfg.name,
-        "metrics": metrics,
+        "name": run.cfg.name,
+        "metrics": cycle_metrics(traces, sl),
         "cycles": len(r.cycle_start_index),
         "periodicity_errors": r.periodicity_errors,
         "periodic": bool(r.periodicity_errors and r.periodicity_errors[-1] < hbc.periodicity_tol),
@@ -446,21 +459,25 @@ def run_case(cfg: CaseConfig, out: str | Path, comm=MPI.COMM_WORLD, restart: str
         "steps_last_cycle": len(traces["t"]) - 1 - i0,
         "newton_iterations_per_step_last_cycle": float(np.mean(r.newton_iterations[i0 + 1:])),
         "step_cuts": r.step_cuts,
-        "dofs": ndofs,
-        "activation": activation.source,
-        "solver": heart.solver.stats.as_dict(),
-        "provenance": provenance(cfg, heart.geometry.mesh_hash, comm),
+        "dofs": run.dofs,
+        "activation": run.activation.source,
+        "solver": run.heart.solver.stats.as_dict(),
+        "provenance": provenance(run.cfg, run.heart.geometry.mesh_hash, run.comm),
     }
-    if comm.rank == 0:
-        write_traces_csv(traces, out / "traces.csv")
-        plot_pv_loops(traces, sl, out / "pv_loops.png", title=cfg.name)
-        atomic_write_json(out / "metrics.json", summary)
-        for name in FAILURE_FILES:  # an earlier attempt's failure, now superseded
-            (out / name).unlink(missing_ok=True)
+    return RunResult(traces, sl, summary)
+
+
+def write(run: RunState, result: RunResult) -> None:
+    """``traces.csv``, ``pv_loops.png`` and ``metrics.json`` (rank 0); an earlier attempt's failure files go."""
+    rd = run.rundir
+    if run.comm.rank == 0:
+        rd.write_traces(result.traces)
+        rd.write_pv_loops(result.traces, result.last_cycle, title=run.cfg.name)
+        rd.write_metrics(result.summary)
+        rd.clear_failure()  # an earlier attempt's failure, now superseded
     for c in ("LV", "RV"):
-        m = metrics[c]
-        console.print(
+        m = result.summary["metrics"][c]
+        run.console.print(
             f"{c}: EDV {m['edv_ml']:.1f} mL  ESV {m['esv_ml']:.1f} mL  SV {m['sv_ml']:.1f} mL  EF {m['ef']:.3f}  "
             f"SW {m['sw_j']:.3f} J  peak {m['p_peak_mmhg']:.1f} mmHg"
         )
-    return summary

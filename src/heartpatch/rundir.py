@@ -4,13 +4,13 @@ A run (``heartpatch run``, a study variant, the 0D ``heartpatch circulation``, a
 
     metrics.json          the last cycle's metrics (SPEC 9) per ventricle, with the run's statistics and provenance
     traces.csv            every step: t [s], pressures [mmHg], volumes [mL], flows [mL/s], alpha [kPa]
-    pv_loops.png          LV and RV pressure-volume loops of the last cycle
+    pv_loops.png          LV and RV pressure-volume loops of the last cycle (:func:`plot_pv_loops`)
     checkpoint.npz        the state at the end of the last finished cycle (resume, restart)
     failure.json, failed_state.npz, failed_traces.csv     what a failed run leaves for diagnosis and restart
     fields/cycleNN_displacement.bp, fields/cycleNN_cellwise.bp   ParaView series of the cycle NN (0-based)
     fields/cycleNN_<f>T.vtu                                       one self-contained snapshot at t = f T
 
-Only :class:`RunDirectory` and the two trace functions below know these names, the CSV columns and their units;
+Only :class:`RunDirectory` and the functions below know these names, the CSV columns and their units;
 the run pipeline, the study store, the report, the calibration and the commands go through them.
 """
 
@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from heartpatch.checkpoint import read_state, remove_temporaries
-from heartpatch.output import atomic_write_json, atomic_write_text
+from heartpatch.output import atomic_write_json, atomic_write_text, save_figure
 from heartpatch.units import KPA_TO_MMHG, MM3_TO_ML
 
 #: the results of a finished run
@@ -88,6 +88,25 @@ def read_traces(path: str | Path) -> dict[str, np.ndarray]:
         key, factor = _key(column)
         out[key] = data[:, j] / factor
     return out
+
+
+def plot_pv_loops(traces: dict[str, np.ndarray], sl: slice, path: str | Path, title: str = "") -> Path:
+    """LV and RV pressure-volume loops (mL, mmHg) of the samples ``sl`` of traces in solver units (keys ``p_LV``,
+    ``V_LV``, ``p_RV``, ``V_RV``): the ``pv_loops.png`` of the 3D run and of the 0D heart."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(9, 4))
+    for ax, c in zip(axes, ("LV", "RV"), strict=True):
+        ax.plot(traces[f"V_{c}"][sl] * MM3_TO_ML, traces[f"p_{c}"][sl] * KPA_TO_MMHG, "-", lw=1.8)
+        ax.set_xlabel(f"{c} volume [mL]")
+        ax.set_ylabel(f"{c} pressure [mmHg]")
+        ax.grid(alpha=0.3)
+        ax.set_title(f"{c} {title}".strip())
+    fig.tight_layout()
+    return save_figure(fig, path)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -174,6 +193,10 @@ class RunDirectory:
     def write_traces(self, traces: dict[str, np.ndarray], failed: bool = False) -> Path:
         """``traces.csv`` (or ``failed_traces.csv``) from traces in solver units."""
         return write_traces(traces, self.failed_traces if failed else self.traces)
+
+    def write_pv_loops(self, traces: dict[str, np.ndarray], sl: slice, title: str = "") -> Path:
+        """``pv_loops.png``: the LV and RV loops of the samples ``sl`` (see :func:`plot_pv_loops`)."""
+        return plot_pv_loops(traces, sl, self.pv_loops, title)
 
     def read_traces(self) -> dict[str, np.ndarray]:
         """Every column of ``traces.csv`` in solver units."""

@@ -528,7 +528,7 @@ def parse_study(data: dict, source: str = "study", root: Path | None = None, pre
         merged["name"] = name
         merged = _resolve_paths(merged, root)
         case = validate(CaseConfig, merged, source=f"{source}: variant '{name}'")
-        from heartpatch.study_runs import case_hash
+        from heartpatch.run import case_hash
 
         groups = (s.group,) if isinstance(s.group, str) else tuple(s.group)
         if not groups:
@@ -743,7 +743,7 @@ def execute_job(job: dict, stop: threading.Event | None = None, on_start=None) -
     """Compute one variant in a child process and publish it atomically; returns its outcome.
 
     The work directory ``<name>.tmp-<case hash>`` survives a crash or an interruption, and the next attempt
-    resumes from its checkpoint (:func:`heartpatch.study_runs.run_case` with ``resume=True``). If the previous
+    resumes from its checkpoint (:func:`heartpatch.run.run_case` with ``resume=True``). If the previous
     finished result has the same physics (only the cycle budget or the output times changed), the attempt starts
     from a copy of it. Runs in a thread of the local runner or in a Dask worker (no shared state but the files).
 
@@ -836,7 +836,7 @@ def worker_main(job_file: str | Path) -> int:
     """Entry point of a variant's process: run its case in its work directory; errors go to ``error.json``."""
     from mpi4py import MPI
 
-    from heartpatch.study_runs import run_case
+    from heartpatch.run import run_case
 
     job_file = Path(job_file)
     tmp = job_file.parent

@@ -1,5 +1,6 @@
 """``heartpatch circulation``: run the 0D-only heart (syspul with elastance ventricles, SPEC 7) and report SPEC 9
-metrics of the last cycle: a table on screen, traces CSV, metrics JSON and a PV-loop figure in ``--out``."""
+metrics of the last cycle: a table on screen; traces.csv, metrics.json and pv_loops.png in ``--out``
+(:class:`heartpatch.rundir.RunDirectory`; the traces keep the 0D model's names: ``p_v_l_mmHg``, ``V_v_l_mL``, ...)."""
 
 from __future__ import annotations
 
@@ -32,6 +33,7 @@ def register(app: typer.Typer) -> None:
         from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
         from heartpatch.circulation import SysPulModel, ValveLaw, integrate
+        from heartpatch.rundir import RunDirectory
 
         console = Console()
         model = SysPulModel(valve=ValveLaw(valve.value, valve_eps), ventricles="elastance")
@@ -55,11 +57,14 @@ def register(app: typer.Typer) -> None:
 
         metrics = result.ventricle_metrics()
         _print_table(console, result, metrics)
-        out.mkdir(parents=True, exist_ok=True)
-        write_traces_csv(result, out / "traces.csv")
-        write_metrics_json(result, metrics, out / "metrics.json", dt=dt, valve=model.valve)
-        plot_pv_loops(result, out / "pv_loops.png")
-        console.print(f"wrote {out / 'traces.csv'}, {out / 'metrics.json'}, {out / 'pv_loops.png'}")
+        rd = RunDirectory(out)
+        rd.path.mkdir(parents=True, exist_ok=True)
+        rd.write_traces(traces(result))
+        rd.write_metrics(metrics_record(result, metrics, dt=dt, valve=model.valve))
+        p, V = result.pressures(), result.volumes()
+        loops = {"p_LV": p["p_v_l"], "V_LV": V["V_v_l"], "p_RV": p["p_v_r"], "V_RV": V["V_v_r"]}
+        rd.write_pv_loops(loops, result.cycle_slice(-1), title=f"0D heart, cycle {result.n_cycles}")
+        console.print(f"wrote {rd.traces}, {rd.metrics}, {rd.pv_loops}")
 
 
 def _print_table(console, result, metrics: dict) -> None:
@@ -86,29 +91,14 @@ def _print_table(console, result, metrics: dict) -> None:
         )
 
 
-def write_traces_csv(result, path: Path) -> None:
-    """All traces in reported units: time [s], pressures [mmHg], volumes [mL], flows [mL/s]."""
-    import numpy as np
-
-    from heartpatch.units import KPA_TO_MMHG, MM3_TO_ML
-
-    cols, names = [result.t], ["t_s"]
-    for k, v in result.pressures().items():
-        cols.append(v * KPA_TO_MMHG)
-        names.append(f"{k}_mmHg")
-    for k, v in result.volumes().items():
-        cols.append(v * MM3_TO_ML)
-        names.append(f"{k}_mL")
-    for k, v in result.flows().items():
-        cols.append(v * MM3_TO_ML)
-        names.append(f"{k}_mL_per_s")
-    np.savetxt(path, np.column_stack(cols), delimiter=",", header=",".join(names), comments="", fmt="%.10g")
+def traces(result) -> dict:
+    """Every trace of the 0D run in solver units (keys as the model names them: ``p_v_l``, ``V_v_l``, ``q_av``, ...)."""
+    return {"t": result.t, **result.pressures(), **result.volumes(), **result.flows()}
 
 
-def write_metrics_json(result, metrics: dict, path: Path, dt: float, valve) -> None:
-    import json
-
-    doc = {
+def metrics_record(result, metrics: dict, dt: float, valve) -> dict:
+    """The ``metrics.json`` of the 0D run: periodicity, time step, valve law, SPEC 9 metrics, parameters."""
+    return {
         "cycles": result.n_cycles,
         "periodic": result.periodic,
         "periodicity_tol": result.tol,
@@ -120,28 +110,3 @@ def write_metrics_json(result, metrics: dict, path: Path, dt: float, valve) -> N
         "RV": metrics["RV"].as_dict(),
         "parameters": result.model.params.as_dict(),
     }
-    path.write_text(json.dumps(doc, indent=2))
-
-
-def plot_pv_loops(result, path: Path) -> None:
-    """LV and RV pressure-volume loops of the last cycle [mL, mmHg]."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from heartpatch.output import save_figure
-    from heartpatch.units import KPA_TO_MMHG, MM3_TO_ML
-
-    sl = result.cycle_slice(-1)
-    p, V = result.pressures(), result.volumes()
-    fig, ax = plt.subplots(figsize=(5.5, 4.5))
-    for side, label, color in (("l", "LV", "tab:red"), ("r", "RV", "tab:blue")):
-        ax.plot(V[f"V_v_{side}"][sl] * MM3_TO_ML, p[f"p_v_{side}"][sl] * KPA_TO_MMHG, color=color, label=label)
-    ax.set_xlabel("volume [mL]")
-    ax.set_ylabel("pressure [mmHg]")
-    ax.set_title(f"0D heart, cycle {result.n_cycles}")
-    ax.legend()
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    save_figure(fig, path, dpi=120)

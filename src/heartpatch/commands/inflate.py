@@ -42,7 +42,7 @@ def register(app: typer.Typer) -> None:
             },
             "inflate options",
         )
-        from heartpatch.study_runs import run_inflation
+        from heartpatch.run import run_inflation
         from heartpatch.validation import validate_case
 
         validate_case(cfg, "inflate")  # every input (one kind of target, the tags it needs), before any mesh

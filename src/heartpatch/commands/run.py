@@ -22,7 +22,7 @@ def register(app: typer.Typer) -> None:
         pv_loops.png, 3D fields for ParaView (fields/*.bp) and checkpoint.npz for restarts.
         """
         from heartpatch.config import load_case, with_overrides
-        from heartpatch.study_runs import run_case
+        from heartpatch.run import run_case
 
         cfg = load_case(case)
         cfg = with_overrides(
