@@ -19,8 +19,10 @@ from pathlib import Path
 
 import numpy as np
 from mpi4py import MPI
+from scipy.spatial import cKDTree
 
 from heartpatch.errors import ConfigError
+from heartpatch.output import atomic_file
 
 #: names of the hidden temporaries written by the atomic writers of heartpatch (checkpoints, results, figures)
 TEMPORARY_PATTERNS = (".*.tmp", ".*.tmp.*")
@@ -46,8 +48,6 @@ def gather_function(f) -> tuple[np.ndarray, np.ndarray] | tuple[None, None]:
 
 def scatter_function(f, X_saved: np.ndarray, vals_saved: np.ndarray, tol: float = 1e-6) -> None:
     """Assign ``f`` from saved (coordinates, values) by matching dof coordinates."""
-    from scipy.spatial import cKDTree
-
     V = f.function_space
     bs = V.dofmap.index_map_bs
     X = V.tabulate_dof_coordinates()
@@ -66,8 +66,6 @@ def scatter_function(f, X_saved: np.ndarray, vals_saved: np.ndarray, tol: float 
 
 def _write_npz_atomically(path: Path, arrays: dict) -> None:
     """``np.savez`` through :func:`heartpatch.output.atomic_file` (hidden temporary, fsync, rename)."""
-    from heartpatch.output import atomic_file
-
     with atomic_file(path) as tmp:
         np.savez(tmp, **arrays)
 

@@ -18,7 +18,11 @@ from typing import Any
 
 import numpy as np
 
-import heartpatch
+import heartpatch  # (orders MPI before dolfinx)
+import dolfinx
+import dolfinx.io
+import meshio
+from dolfinx import fem
 
 
 @contextlib.contextmanager
@@ -76,8 +80,6 @@ def atomic_write_json(path: str | Path, data: dict) -> Path:
 
 def provenance(config: Any = None, mesh_hash: str | None = None, comm=None, **extra) -> dict:
     """What produced a result: package version, configuration, mesh hash, MPI size, host and time."""
-    import dolfinx
-
     record = {
         "heartpatch_version": heartpatch.__version__,
         "dolfinx_version": dolfinx.__version__,
@@ -113,8 +115,6 @@ class FieldWriter:
     """
 
     def __init__(self, comm, path: str | Path, functions: list):
-        import dolfinx.io
-
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._writer = dolfinx.io.VTXWriter(comm, str(self.path), functions, engine="BP4")
@@ -140,9 +140,6 @@ def write_snapshot_vtu(path: str | Path, mesh, point_fields: dict, cell_fields: 
     over ``comm``; rank 0 gathers the owned cells of every rank and writes the file (vertices on partition
     boundaries appear once per rank, which ParaView does not mind). Returns the path on rank 0, else None.
     """
-    import meshio
-    from dolfinx import fem
-
     comm = comm if comm is not None else mesh.comm
     tdim = mesh.topology.dim
     n_cells = mesh.topology.index_map(tdim).size_local
