@@ -64,7 +64,7 @@ def test_restart_checkpoint_is_validated(tmp_path):
 def test_dt_min_does_not_change_the_case_hash():
     """A run that failed at dt_min resumes from its checkpoint with a smaller dt_min; other steps start anew."""
     from heartpatch.config import CaseConfig
-    from heartpatch.study_runs import case_hash
+    from heartpatch.run import case_hash
 
     base = CaseConfig.model_validate({"heartbeat": {"dt_min": 1e-3}})
     assert case_hash(base) == case_hash(CaseConfig.model_validate({"heartbeat": {"dt_min": 1e-4}}))

@@ -32,7 +32,7 @@ def fresh_heartbeat(heart, dt_min=1e-3):
     """A heartbeat from the unloaded state on the shared heart."""
     from heartpatch.config import CaseConfig
     from heartpatch.heartbeat import CoupledHeartbeat, TimeStepping
-    from heartpatch.study_runs import build_activation, build_circulation
+    from heartpatch.heart import build_activation, build_circulation
 
     mech = heart.mechanics
     mech.u.x.array[:] = 0.0

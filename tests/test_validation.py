@@ -112,13 +112,13 @@ def test_a_valid_case_is_summarized_without_meshing(tmp_path, monkeypatch):
 def test_run_and_inflate_validate_before_building_anything(tmp_path, monkeypatch):
     """The whole case (here: the circulation timing, an inflation target) is checked before any mesh."""
     import heartpatch.heart
-    import heartpatch.study_runs
+    import heartpatch.run
 
     def computing(*args, **kwargs):
         pytest.fail("a computation started before the case was validated")
 
-    for mod, name in ((heartpatch.heart, "build_heart"), (heartpatch.study_runs, "run_case"),
-                      (heartpatch.study_runs, "run_inflation")):  # fmt: skip
+    for mod, name in ((heartpatch.heart, "build_heart"), (heartpatch.run, "run_case"),
+                      (heartpatch.run, "run_inflation")):  # fmt: skip
         monkeypatch.setattr(mod, name, computing)
     case = write(tmp_path / "case.toml", "[circulation.parameters]\nt_es = 0.9\n")
     result = runner.invoke(app, ["run", str(case), "--out", str(tmp_path / "out")])

@@ -48,7 +48,7 @@ from heartpatch.study.store import (
     write_run_json,
     write_study_json,
 )
-from heartpatch.study_runs import run_case
+from heartpatch.run import run_case
 
 
 class StudyFailedError(HeartpatchError):
@@ -95,7 +95,7 @@ def execute_job(job: dict, stop: threading.Event | None = None, on_start=None) -
     """Compute one variant in a child process and publish it atomically; returns its outcome.
 
     The work directory ``<name>.tmp-<case hash>`` survives a crash or an interruption, and the next attempt
-    resumes from its checkpoint (:func:`heartpatch.study_runs.run_case` with ``resume=True``). If the previous
+    resumes from its checkpoint (:func:`heartpatch.run.run_case` with ``resume=True``). If the previous
     finished result has the same physics (only the cycle budget or the output times changed), the attempt starts
     from a copy of it. Runs in a thread of the local runner or in a Dask worker (no shared state but the files).
 

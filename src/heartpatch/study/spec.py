@@ -21,7 +21,7 @@ fractional recovery FR = (X - X_f) / (X_h - X_f) (SPEC 9; thinned variants again
 (``data/studies/paper.toml``) holds the 22 variants of SPEC 10.
 
 Each resolved :class:`Variant` carries two hashes: :func:`variant_hash` of its whole case (the cache key of a
-finished result) and the case hash of its physics (:func:`heartpatch.study_runs.case_hash`; the key of its work
+finished result) and the case hash of its physics (:func:`heartpatch.run.case_hash`; the key of its work
 directory, which a longer cycle budget resumes).
 """
 
@@ -44,7 +44,7 @@ from pydantic import BaseModel, ConfigDict, Field, create_model, field_validator
 import heartpatch
 from heartpatch.config import CaseConfig, closest, validate
 from heartpatch.errors import ConfigError, HeartpatchError
-from heartpatch.study_runs import case_hash
+from heartpatch.run import case_hash
 from heartpatch.validation import validate_case
 
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$")
