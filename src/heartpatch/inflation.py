@@ -83,6 +83,22 @@ def _check_cavities(mechanics, names) -> None:
         raise ConfigError(f"no cavity {sorted(unknown)} in this geometry (cavities: {mechanics.cavities})")
 
 
+def save_state(mechanics) -> tuple[np.ndarray, dict[str, float]]:
+    """The displacement dofs and the values of every registered multiplier (the cavity pressures and e.g. the
+    activations or the Klotz multipliers of the calibration), to return to with :func:`restore_state`."""
+    return mechanics.u.x.array.copy(), {m: float(c.value) for m, c in mechanics.multiplier.items()}
+
+
+def restore_state(mechanics, solver, state: tuple[np.ndarray, dict[str, float]]) -> None:
+    """Return to a state of :func:`save_state` (the solver's Jacobian is then out of date)."""
+    u, values = state
+    mechanics.u.x.array[:] = u
+    mechanics.u.x.scatter_forward()
+    for m, v in values.items():
+        mechanics.multiplier[m].value = v
+    solver.invalidate_jacobian()
+
+
 def continuation(
     mechanics,
     solver,
@@ -91,10 +107,13 @@ def continuation(
     steps: int = 10,
     max_cuts: int = 6,
     callback: Callable[[float], None] | None = None,
+    what: str = "inflation",
 ) -> InflationResult:
     """Continuation in a load factor ``lam`` from 0 to 1 with step halving on failure.
 
-    The building block of every quasi-static ramp here.
+    The building block of every quasi-static ramp here and of the calibration (SPEC 8). A failed increment (Newton
+    failure or an inverted element, det F <= 0) is retried from the last converged state - the displacement and
+    every registered multiplier (:func:`save_state`) - with half the increment.
 
     Parameters
     ----------
@@ -111,13 +130,14 @@ def continuation(
         Halvings in a row allowed before giving up (the state is then the last converged one).
     callback : callable, optional
         Called with each converged load factor.
+    what : str
+        What is ramped, for the error message.
     """
     if steps < 1:
         raise ConfigError(f"steps must be >= 1 (got {steps})")
     result = InflationResult()
     result.append(0.0, mechanics.pressures(), mechanics.cavity_volumes(), 0)
-    u_good = mechanics.u.x.array.copy()
-    p_good = mechanics.pressures()
+    good = save_state(mechanics)
     lam, dlam, cuts = 0.0, 1.0 / steps, 0
     while lam < 1.0 - 1e-12:
         trial = min(1.0, lam + dlam)
@@ -128,22 +148,18 @@ def continuation(
             if not ok:
                 raise SolverError("an element inverted (det F <= 0)")
         except SolverError as exc:
-            mechanics.u.x.array[:] = u_good
-            mechanics.u.x.scatter_forward()
-            mechanics.set_pressures(p_good)
-            solver.invalidate_jacobian()
+            restore_state(mechanics, solver, good)
             cuts += 1
             if cuts > max_cuts:
                 raise SolverError(
-                    f"inflation failed at load factor {trial:.4g} after {max_cuts} step cuts "
+                    f"{what} failed at load factor {trial:.4g} after {max_cuts} step cuts "
                     f"(last converged load factor {lam:.4g}): {exc}"
                 ) from exc
             dlam *= 0.5
             continue
         lam, cuts = trial, 0
-        u_good[:] = mechanics.u.x.array
-        p_good = mechanics.pressures()
-        result.append(lam, p_good, mechanics.cavity_volumes(), its)
+        good = save_state(mechanics)
+        result.append(lam, mechanics.pressures(), mechanics.cavity_volumes(), its)
         if callback is not None:
             callback(lam)
         # grow the step back toward the nominal increment after successful cuts
