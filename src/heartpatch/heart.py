@@ -132,6 +132,9 @@ class HeartModel:
     alpha: dict
     fields: dict = field(default_factory=dict)
     active_fiber_stress: object = 0.0  # UFL: S_a : e_f (x) e_f (kPa), for output
+    passive_scales: dict = field(default_factory=dict)
+    """With ``klotz_multipliers=True``: the Klotz multipliers as Constants, ``{"LV": k_LV, "RV": k_RV,
+    "exponential": k_e}`` (SPEC 8); ``k_LV``, ``k_RV`` are the solver multipliers ``"k_LV"``, ``"k_RV"``."""
 
 
 def fibers_in_space(ms, space: str):
@@ -203,6 +206,7 @@ def build_heart(
     dynamics: GeneralizedAlpha | None = None,
     active: bool = True,
     cache_dir=None,
+    klotz_multipliers: bool = False,
 ) -> HeartModel:
     """Build the heart model of ``case``.
 
@@ -215,6 +219,11 @@ def build_heart(
         Inertia (None: quasi-static).
     active : bool
         Include the active stress S_a (off for passive inflation: it is zero there anyway).
+    klotz_multipliers : bool
+        The three Klotz multipliers as ``dolfinx.fem.Constant`` (:attr:`HeartModel.passive_scales`) for the
+        calibration (SPEC 8): ``k_LV (1 - chi_RV) + k_RV chi_RV`` on every b_ab and a, ``k_e`` on b1 and b2, and
+        ``k_LV``, ``k_RV`` registered as multipliers of the bordered Newton solver (the residual is linear in them:
+        S_p is not scaled). The healthy paper's law only.
     """
     if geometry is None:
         geo, ms, tissue = build_anatomy(case, comm, cache_dir=cache_dir)
@@ -241,7 +250,22 @@ def build_heart(
         activation_fraction = tissue.activation
         e_f, e_s, e_n = tissue.e_f, tissue.e_s, tissue.e_n
         fields.update({k: getattr(tissue, k) for k in ("fibrosis", "activation", "scale_b", "scale_b_ff", "region")})
-    law = passive_law(mat, linear, ff)
+    scales = {}
+    if klotz_multipliers:
+        if mat.law != "nordsletten2021" or tissue is not None:
+            raise ConfigError(f"the Klotz calibration fits the healthy heart with the paper's law: material.law must "
+                              f"be 'nordsletten2021' (got '{mat.law}') and no [infarct] (SPEC 8)")  # fmt: skip
+        scales = {c: fem.Constant(mesh, float(v)) for c, v in
+                  (("LV", mat.linear_scale), ("RV", mat.rv_scale), ("exponential", mat.exponential_scale))}  # fmt: skip
+        region = {"LV": 1.0 - chi_rv, "RV": chi_rv}
+        unit = passive_law(mat.model_copy(update={"exponential_scale": 1.0}), 1.0)  # Table-2 values, unscaled
+
+        def klotz_law(linear):
+            return unit.scaled(linear=linear, exponential=scales["exponential"])
+
+        law = klotz_law(scales["LV"] * region["LV"] + scales["RV"] * region["RV"])
+    else:
+        law = passive_law(mat, linear, ff)
     alpha = {"LV": fem.Constant(mesh, 0.0), "RV": fem.Constant(mesh, 0.0)}
     active_law = None
     if active:
@@ -271,9 +295,14 @@ def build_heart(
             other = "RV" if c == "LV" else "LV"
             load = ufl.replace(active_work, {alpha[c]: ufl.as_ufl(1.0), alpha[other]: ufl.as_ufl(0.0)})
             mech.add_multiplier(f"alpha_{c}", alpha[c], load)
+    for c in mech.cavities if klotz_multipliers else ():
+        # dR/dk_c: the S_v + S_e of the region of ventricle c at unit multiplier (S_p is not scaled)
+        part = klotz_law(region[c])
+        S_c = part.S_v(mech.F, e_f, e_s, e_n) + part.S_e(mech.F)
+        mech.add_multiplier(f"k_{c}", scales[c], ufl.inner(mech.F * S_c, ufl.grad(mech.v)) * mech.dx)
     solver = BorderedNewton(mech, options)
     S_a_ff = ufl.inner(S_a * e_f, e_f) if active_law is not None else ufl.as_ufl(0.0)
-    return HeartModel(case, geo, ms, tissue, mech, solver, alpha, fields, S_a_ff)
+    return HeartModel(case, geo, ms, tissue, mech, solver, alpha, fields, S_a_ff, scales)
 
 
 def cell_average(expr, mesh, quadrature_degree: int, name: str) -> tuple[fem.Function, Callable[[], None]]:
