@@ -21,7 +21,6 @@ from heartpatch.calibration import (
     EDPoint,
     PassiveFitOptions,
     PassiveTargets,
-    build_scalable_heart,
     coupled_initial_pressures,
     default_calibration_dir,
     fit_passive,
@@ -95,7 +94,8 @@ def test_passive_fit_recovers_known_multipliers():
     targets = PassiveTargets.from_samples(p_lv, V["LV"], ed, "inflation with known multipliers")
 
     start = CaseConfig.model_validate(COARSE_P1)  # Table 2: k_LV = 1, R = 28.9, k_e = 1
-    fitter = build_scalable_heart(start, geometry=heart.geometry, microstructure=heart.microstructure)
+    fitter = build_heart(start, geometry=heart.geometry, microstructure=heart.microstructure, active=False,
+                         klotz_multipliers=True)
     fit = fit_passive(fitter, targets, PassiveFitOptions(xtol=1e-4))
     got = fit.parameters.material_overrides()
     for k, v in known.items():
