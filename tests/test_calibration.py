@@ -7,7 +7,6 @@ element, and P1 keeps every inflation at ~2 s.
 from __future__ import annotations
 
 import json
-import math
 import tomllib
 
 import numpy as np
@@ -17,6 +16,7 @@ from typer.testing import CliRunner
 from heartpatch.activation import ActivationTable
 from heartpatch.calibration import (
     KLOTZ_A_N,
+    PHYSIOLOGICAL_RANGES,
     CycleTargets,
     EDPoint,
     PassiveFitOptions,
@@ -30,12 +30,13 @@ from heartpatch.calibration import (
     klotz_volume,
     load_calibration,
     load_default_calibration,
+    physiology_check,
     read_material_snippet,
     reference_volumes,
     run_activation_calibration,
 )
 from heartpatch.cli import app
-from heartpatch.config import CaseConfig, MaterialConfig, validate, with_overrides
+from heartpatch.config import CaseConfig, MaterialConfig, load_case, validate, with_overrides
 from heartpatch.errors import ConfigError
 from heartpatch.heart import build_heart
 from heartpatch.inflation import inflate
@@ -284,33 +285,105 @@ def test_calibrate_activation_cli_with_a_data_file(tmp_path):
 # ----------------------------------------------------------------------------------------------------------
 # The stored default
 # ----------------------------------------------------------------------------------------------------------
-def test_default_calibration_is_complete_and_physiological():
-    """The stored default loads as [material] overrides + alpha table, with a record of how it was obtained, and
-    its coupled healthy beat was checked against adult ranges (see the record)."""
+def test_default_calibration_loads_as_stored():
+    """The stored default loads as [material] overrides + the alpha table of activation.csv, the same in
+    calibration.json, material.toml and healthy.toml, and healthy.toml is a valid case."""
     material, table = load_default_calibration()
     MaterialConfig.model_validate(material)
     assert set(material) == {"linear_scale", "rv_scale", "exponential_scale"}
-    assert table.T == 1.0 and all(np.all(a >= 0) for a in table.alpha.values())
     cal = load_calibration(default_calibration_dir())
+    assert cal.material == material
+    d = default_calibration_dir()
+    assert read_material_snippet(d / "material.toml") == material
+    # the table is activation.csv read as written (no resampling), periodic with the record's T
+    raw = np.genfromtxt(d / "activation.csv", delimiter=",", names=True)
+    assert table.T == cal.record["T_s"] == 1.0
+    assert np.array_equal(table.t, raw["t_s"])
+    for c in ("LV", "RV"):
+        assert np.array_equal(table.alpha[c], raw[f"alpha_{c}_kPa"])
+        assert np.all(table.alpha[c] >= 0)
     rec = cal.record
     for key in ("commands", "mesh_hash", "heartpatch_version", "date", "passive", "activation", "geometry"):
         assert rec.get(key), key
+    # what the record says of the data (the code paths are tested above and below: the ED points are recomputed
+    # by test_default_calibration_reproduces_its_end_diastolic_points, the physiology by the tests after it)
     assert rec["passive"]["converged"]
-    assert max(abs(v) for v in rec["passive"]["residuals"]["ed_volume_mismatch_ml"].values()) < 1e-3
     for c in ("LV", "RV"):
         assert rec["activation"]["residuals"][c]["max_relative_volume_mismatch"] < 0.02
         assert rec["coupled_check"]["errors"][c]["pressure"] < 0.02
         assert rec["coupled_check"]["errors"][c]["volume"] < 0.02
-    phys = rec["physiology_check"]
-    assert phys["all_within"], phys
-    # the stored healthy case is a valid case file
-    with open(cal.table_path.parent / "healthy.toml", "rb") as fh:
+    # the stored healthy case is a valid case file with the same material and 0D initial pressures
+    with open(d / "healthy.toml", "rb") as fh:
         data = tomllib.load(fh)
     data["activation"]["table"] = str(cal.table_path)
-    validate(CaseConfig, data)
-    assert math.isclose(data["material"]["linear_scale"], material["linear_scale"])
+    case = validate(CaseConfig, data)
+    assert {k: getattr(case.material, k) for k in material} == material
     over = cal.case_overrides()
     assert set(over["circulation"]["parameters"]) >= {"p_ven_sys_0", "p_at_l_0"}
+    assert {k: case.circulation.parameters[k] for k in cal.circulation} == cal.circulation
+    assert over["activation"]["table"] == str(cal.table_path)
+
+
+@pytest.mark.slow
+def test_default_calibration_reproduces_its_end_diastolic_points():
+    """The stored material in today's heart (the record's mesh, P2) still passes through the ED points it was
+    fitted to (~50 s): a change of the mesh, the fibers or the passive law shows here."""
+    cal = load_calibration(default_calibration_dir())
+    cfg = load_case(default_calibration_dir() / "healthy.toml")
+    heart = build_heart(cfg, active=False)
+    assert heart.geometry.mesh_hash == cal.record["mesh_hash"]
+    ed = cal.record["passive"]["targets"]["ed"]
+    inflate(heart.mechanics, heart.solver, {c: e["edp_mmhg"] * MMHG_TO_KPA for c, e in ed.items()}, steps=4)
+    V = heart.mechanics.cavity_volumes()
+    for c, e in ed.items():
+        assert V[c] * MM3_TO_ML == pytest.approx(e["edv_ml"], rel=1e-6), c
+
+
+def _stored_beat():
+    """The metrics of the stored healthy beat and traces whose pressure at each t_ed is its recorded EDP."""
+    phys = load_calibration(default_calibration_dir()).record["physiology_check"]
+    metrics = phys["metrics_last_cycle"]
+    traces = {"t": np.array([0.0, 10.0])}
+    for c in ("LV", "RV"):
+        traces[f"p_{c}"] = np.full(2, phys["values"][c]["edp_mmhg"] * MMHG_TO_KPA)
+    return phys, metrics, traces
+
+
+def test_default_calibration_beat_is_physiological():
+    """physiology_check recomputed on the stored beat's metrics with today's PHYSIOLOGICAL_RANGES: every value
+    within range and the SV balanced; the stored check was made against the same ranges."""
+    phys, metrics, traces = _stored_beat()
+    check = physiology_check(traces, metrics)
+    assert check["ranges"] == PHYSIOLOGICAL_RANGES
+    assert json.loads(json.dumps(PHYSIOLOGICAL_RANGES)) == phys["ranges"]
+    for c, ranges in PHYSIOLOGICAL_RANGES.items():
+        for k, (lo, hi) in ranges.items():
+            assert lo <= check["values"][c][k] <= hi, (c, k)
+            assert check["values"][c][k] == pytest.approx(phys["values"][c][k], rel=1e-12), (c, k)
+    assert check["sv_balance"] == pytest.approx(phys["sv_balance"], rel=1e-12) and check["sv_balance"] < 0.05
+    assert check["all_within"]
+
+
+def test_physiology_check_flags_a_beat_out_of_range():
+    """Each kind of failure is flagged: a low SV (and EF), a high EDP from the traces, and unbalanced SVs."""
+    _, metrics, traces = _stored_beat()
+    weak = {c: dict(m) for c, m in metrics.items()}
+    weak["LV"].update(sv_ml=30.0, ef=0.16)
+    weak["RV"].update(sv_ml=30.0, ef=0.18)
+    check = physiology_check(traces, weak)
+    assert not check["all_within"]
+    assert check["within"]["LV"] == {"p_peak_mmhg": True, "edp_mmhg": True, "edv_ml": True, "sv_ml": False,
+                                     "ef": False}  # fmt: skip
+    high = dict(traces, p_LV=np.full(2, 20.0 * MMHG_TO_KPA))
+    check = physiology_check(high, metrics)
+    assert check["values"]["LV"]["edp_mmhg"] == pytest.approx(20.0, rel=1e-12)
+    assert not check["within"]["LV"]["edp_mmhg"] and all(check["within"]["RV"].values())
+    assert not check["all_within"]
+    unbalanced = {c: dict(m) for c, m in metrics.items()}
+    unbalanced["RV"]["sv_ml"] = metrics["LV"]["sv_ml"] * 1.1  # within the range, but 10 % off the LV's
+    check = physiology_check(traces, unbalanced)
+    assert all(all(w.values()) for w in check["within"].values())
+    assert check["sv_balance"] == pytest.approx(0.1, rel=1e-9) and not check["all_within"]
 
 
 def test_reference_volumes_do_not_disturb_the_state():
