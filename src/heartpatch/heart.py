@@ -146,6 +146,9 @@ class HeartModel:
     alpha: dict
     fields: dict = field(default_factory=dict)
     active_fiber_stress: object = 0.0  # UFL: S_a : e_f (x) e_f (kPa), for output
+    passive_scales: dict = field(default_factory=dict)
+    """With ``klotz_multipliers=True``: the Klotz multipliers as Constants, ``{"LV": k_LV, "RV": k_RV,
+    "exponential": k_e}`` (SPEC 8); ``k_LV``, ``k_RV`` are the solver multipliers ``"k_LV"``, ``"k_RV"``."""
 
 
 def fibers_in_space(ms, space: str):
@@ -212,6 +215,7 @@ def build_heart(
     dynamics: GeneralizedAlpha | None = None,
     active: bool = True,
     cache_dir=None,
+    klotz_multipliers: bool = False,
 ) -> HeartModel:
     """Build the heart model of ``case``.
 
@@ -224,6 +228,11 @@ def build_heart(
         Inertia (None: quasi-static).
     active : bool
         Include the active stress S_a (off for passive inflation: it is zero there anyway).
+    klotz_multipliers : bool
+        The three Klotz multipliers as ``dolfinx.fem.Constant`` (:attr:`HeartModel.passive_scales`) for the
+        calibration (SPEC 8): ``k_LV (1 - chi_RV) + k_RV chi_RV`` on every b_ab and a, ``k_e`` on b1 and b2, and
+        ``k_LV``, ``k_RV`` registered as multipliers of the bordered Newton solver (the residual is linear in them:
+        S_p is not scaled). The healthy paper's law only.
     """
     if geometry is None:
         geo, ms, tissue = build_anatomy(case, comm, cache_dir=cache_dir)
@@ -250,7 +259,22 @@ def build_heart(
         activation_fraction = tissue.activation
         e_f, e_s, e_n = tissue.e_f, tissue.e_s, tissue.e_n
         fields.update({k: getattr(tissue, k) for k in ("fibrosis", "activation", "scale_b", "scale_b_ff", "region")})
-    law = passive_law(mat, linear, ff)
+    scales = {}
+    if klotz_multipliers:
+        if mat.law != "nordsletten2021" or tissue is not None:
+            raise ConfigError(f"the Klotz calibration fits the healthy heart with the paper's law: material.law must "
+                              f"be 'nordsletten2021' (got '{mat.law}') and no [infarct] (SPEC 8)")  # fmt: skip
+        scales = {c: fem.Constant(mesh, float(v)) for c, v in
+                  (("LV", mat.linear_scale), ("RV", mat.rv_scale), ("exponential", mat.exponential_scale))}  # fmt: skip
+        region = {"LV": 1.0 - chi_rv, "RV": chi_rv}
+        unit = passive_law(mat.model_copy(update={"exponential_scale": 1.0}), 1.0)  # Table-2 values, unscaled
+
+        def klotz_law(linear):
+            return unit.scaled(linear=linear, exponential=scales["exponential"])
+
+        law = klotz_law(scales["LV"] * region["LV"] + scales["RV"] * region["RV"])
+    else:
+        law = passive_law(mat, linear, ff)
     alpha = {"LV": fem.Constant(mesh, 0.0), "RV": fem.Constant(mesh, 0.0)}
     active_law = None
     if active:
@@ -280,9 +304,14 @@ def build_heart(
             other = "RV" if c == "LV" else "LV"
             load = ufl.replace(active_work, {alpha[c]: ufl.as_ufl(1.0), alpha[other]: ufl.as_ufl(0.0)})
             mech.add_multiplier(f"alpha_{c}", alpha[c], load)
+    for c in mech.cavities if klotz_multipliers else ():
+        # dR/dk_c: the S_v + S_e of the region of ventricle c at unit multiplier (S_p is not scaled)
+        part = klotz_law(region[c])
+        S_c = part.S_v(mech.F, e_f, e_s, e_n) + part.S_e(mech.F)
+        mech.add_multiplier(f"k_{c}", scales[c], ufl.inner(mech.F * S_c, ufl.grad(mech.v)) * mech.dx)
     solver = BorderedNewton(mech, options)
     S_a_ff = ufl.inner(S_a * e_f, e_f) if active_law is not None else ufl.as_ufl(0.0)
-    return HeartModel(case, geo, ms, tissue, mech, solver, alpha, fields, S_a_ff)
+    return HeartModel(case, geo, ms, tissue, mech, solver, alpha, fields, S_a_ff, scales)
 
 
 def circulation_parameters(case: CaseConfig) -> SysPulParameters:
@@ -290,10 +319,14 @@ def circulation_parameters(case: CaseConfig) -> SysPulParameters:
     return SysPulParameters.from_dict(case.circulation.parameters)
 
 
-def build_circulation(case: CaseConfig) -> SysPulModel:
-    """The coupled-mode syspul model of ``[circulation]`` (SPEC 7): the 3D ventricles give its p_v, V_v."""
+def build_circulation(case: CaseConfig, ventricles: str = "coupled") -> SysPulModel:
+    """The syspul model of ``[circulation]`` (SPEC 7).
+
+    ``ventricles="coupled"``: the 3D ventricles give its p_v, V_v; ``"elastance"``: the 0D-only heart with
+    time-varying elastance ventricles (the calibration's target traces, ``heartpatch circulation``).
+    """
     valve = ValveLaw(kind=case.circulation.valve, eps=case.circulation.valve_eps)
-    return SysPulModel(params=circulation_parameters(case), valve=valve, ventricles="coupled")
+    return SysPulModel(params=circulation_parameters(case), valve=valve, ventricles=ventricles)
 
 
 def build_activation(case: CaseConfig, params: SysPulParameters) -> ActivationTable:
