@@ -4,7 +4,7 @@
     python scripts/import_graph.py --mermaid  # a mermaid flowchart of the packages, for docs/architecture.md
 
 Every import counts, at module level or inside a function (an import hidden in a function body is still a
-dependency). A module may import modules of its own layer or of lower layers, never of a higher one, and no two modules
+dependency), except those under ``if TYPE_CHECKING:``, which only name types for annotations. A module may import modules of its own layer or of lower layers, never of a higher one, and no two modules
 (nor two top-level units) may import each other through any chain; ``tests/test_architecture.py`` fails on a
 cycle, an upward import, a module the table below does not place, or a module over the size limit.
 """
@@ -59,11 +59,31 @@ def _resolve(module: str, node: ast.ImportFrom, is_package: bool) -> str | None:
     return ".".join(base + ([node.module] if node.module else []))
 
 
+def _is_type_checking(node: ast.AST) -> bool:
+    test = getattr(node, "test", None)
+    return isinstance(node, ast.If) and (
+        (isinstance(test, ast.Name) and test.id == "TYPE_CHECKING")
+        or (isinstance(test, ast.Attribute) and test.attr == "TYPE_CHECKING")
+    )
+
+
+def _runtime_nodes(tree: ast.AST):
+    """Every node of ``tree`` except those under ``if TYPE_CHECKING:`` (annotations only, never imported)."""
+    todo = [tree]
+    while todo:
+        node = todo.pop()
+        yield node
+        if _is_type_checking(node):
+            todo.extend(node.orelse)
+            continue
+        todo.extend(ast.iter_child_nodes(node))
+
+
 def imports(path: Path) -> set[str]:
-    """The heartpatch modules that ``path`` imports (anywhere in the file), as dotted names."""
+    """The heartpatch modules that ``path`` imports at run time (anywhere in the file), as dotted names."""
     module = module_name(path)
     found = set()
-    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+    for node in _runtime_nodes(ast.parse(path.read_text(), str(path))):
         if isinstance(node, ast.Import):
             found |= {a.name for a in node.names if a.name.startswith("heartpatch")}
         elif isinstance(node, ast.ImportFrom):
