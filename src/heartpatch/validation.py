@@ -41,7 +41,14 @@ from heartpatch.circulation import SysPulParameters
 from heartpatch.config import CaseConfig, reject_unknown_names
 from heartpatch.errors import ConfigError, HeartpatchError, MeshError, MissingTagError
 from heartpatch.heart import circulation_parameters
-from heartpatch.tissue import check_inside_heart, default_infarct_centre, gather_mesh, locate_on_lv_wall, wall_distance
+from heartpatch.tissue import (
+    MAX_CENTRE_OFFSET,
+    check_inside_heart,
+    default_infarct_centre,
+    gather_mesh,
+    locate_on_lv_wall,
+    wall_distance,
+)
 
 Purpose = Literal["run", "inflate"]
 
@@ -58,8 +65,6 @@ NEEDED_BY = {"run": "the coupled BiV heartbeat (heartpatch run)", "inflate": "pa
 T_RANGE = (0.1, 5.0)
 #: dt_active may be at most this fraction of the ventricular twitch 1.8 (t_es - t_ed)
 TWITCH_STEPS = 8
-#: how far (mm) an infarct / patch centre may lie from the epicardium (as heartpatch.tissue.MAX_CENTRE_OFFSET)
-MAX_CENTRE_OFFSET = 5.0
 MESH_SUFFIXES = (".msh", ".xdmf", ".vtu", ".vtk")
 
 
