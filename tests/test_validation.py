@@ -61,6 +61,8 @@ BAD_CASES = {
     "surface patch with fibers": ('[infarct]\n[patch]\nkind = "surface"\nfibers = "native"\n',
                                   "patch.fibers applies to transmural patches only"),
     "invalid TOML": ("[geometry\n", "invalid TOML"),
+    "verification law with an infarct": ('[material]\nlaw = "holzapfel_ogden"\n[infarct]\n',
+                                         "verification law without spatial multipliers"),
 }  # fmt: skip
 
 
@@ -107,6 +109,29 @@ def test_a_valid_case_is_summarized_without_meshing(tmp_path, monkeypatch):
     assert "valid for heartpatch run" in output
     assert geometry_hash("biv", BiVParameters(), "coarse")[:12] in output  # the mesh hash, computed not meshed
     assert "T = 1 s, t_ed = 0.2 s, t_es = 0.53 s" in output
+
+
+def test_a_binary_case_file_is_one_error_line(tmp_path):
+    """A file passed by mistake (not text) is a user error with exit code 2, not a UnicodeDecodeError traceback."""
+    case = tmp_path / "heart.toml"
+    case.write_bytes(b"\x89PNG\r\n\x1a\n\x00\xff\xfe binary")
+    code, _, exc = check(case)
+    assert isinstance(exc, ConfigError) and code == 2
+    assert "not a text file" in str(exc) and len(str(exc).splitlines()) == 1
+
+
+def test_the_summary_describes_the_law_the_run_uses(tmp_path, monkeypatch):
+    """The Klotz and RV multipliers are shown for the paper's law only; a verification law shows its parameters."""
+    import heartpatch.geometry.idealized as geo
+
+    monkeypatch.setattr(geo, "_generated_geometry", lambda *a, **k: pytest.fail("check built a mesh"))
+    code, output, _ = check(write(tmp_path / "paper.toml", TINY))
+    assert code == 0 and "RV x28.9" in output
+    ho = TINY + '[material]\nlaw = "holzapfel_ogden"\n[material.parameters]\na = 0.5\n'
+    code, output, _ = check(write(tmp_path / "ho.toml", ho))
+    assert code == 0
+    line = next(ln for ln in output.splitlines() if "holzapfel_ogden" in ln)
+    assert "RV x" not in line and "a = 0.5" in line and "no RV or Klotz multipliers" in line
 
 
 def test_run_and_inflate_validate_before_building_anything(tmp_path, monkeypatch):

@@ -367,7 +367,14 @@ def read_toml(path: str | Path) -> dict:
     if not path.is_file():
         raise ConfigError(f"case file not found: {path}")
     try:
-        return tomllib.loads(path.read_text())
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(
+            f"{path}: not a text file (byte {exc.start} is not UTF-8); a case is a TOML text file, e.g. "
+            "examples/healthy_coarse.toml"
+        ) from None
+    try:
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: invalid TOML: {exc}") from None
 

@@ -111,9 +111,7 @@ class CaseCheck:
             over = ", ".join(f"{k} = {v:g} mm" for k, v in geo.parameters.items()) or "defaults"
             rows.append(("geometry", f"built-in {geo.kind}, {geo.resolution} mesh; parameters: {over}; "
                                      f"mesh hash {str(self.mesh_hash)[:12]}"))  # fmt: skip
-        m = c.material
-        rows.append(("material", f"{m.law}; LV x{m.linear_scale:g}, RV x{m.rv_scale:g}, exponential "
-                                 f"x{m.exponential_scale:g}" + (f"; {m.parameters}" if m.parameters else "")))  # fmt: skip
+        rows.append(("material", material_summary(c.material)))
         n = c.numerics
         rows.append(("numerics", f"P{n.degree}, quadrature degree {n.quadrature_degree}, {n.linear_solver}, "
                                  f"rtol {n.rtol:g}, max {n.max_iterations} Newton iterations"))  # fmt: skip
@@ -233,9 +231,26 @@ def check_activation(case: CaseConfig, P, ventricles: tuple[str, ...] = ("LV", "
     return table
 
 
+def material_summary(m) -> str:
+    """One line saying which law a run uses and with what: the multipliers only where they apply."""
+    if m.law == "nordsletten2021":
+        return (f"{m.law}; LV x{m.linear_scale:g}, RV x{m.rv_scale:g}, exponential x{m.exponential_scale:g}")
+    given = ", ".join(f"{k} = {v:g}" for k, v in m.parameters.items()) or "the law's defaults"
+    return f"{m.law} (verification law, the same everywhere: no RV or Klotz multipliers); {given}"
+
+
 def check_material(case: CaseConfig) -> None:
-    """The parameters of a verification law (the paper's law takes its coefficients under [material])."""
+    """The parameters of a verification law (the paper's law takes its coefficients under [material]).
+
+    A verification law has no spatial multipliers (heart.passive_law): the infarct's stiffening (SPEC 4) and a
+    patch's stiffness could not act, so such a case is refused rather than run with a silently healthy wall.
+    """
     m = case.material
+    if m.law != "nordsletten2021" and case.infarct is not None:
+        raise ConfigError(
+            f"material.law = '{m.law}' is a verification law without spatial multipliers, so the [infarct] "
+            "(and [patch]) stiffness could not act; use law = 'nordsletten2021' (the paper's) for infarcts and patches"
+        )
     if m.law == "nordsletten2021":
         if m.parameters:
             raise ConfigError(
