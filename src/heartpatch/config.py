@@ -109,6 +109,8 @@ class NumericsConfig(Section):
     max_iterations: int = Field(30, ge=1)
     reuse_jacobian: bool = True
     linear_solver: Literal["mumps", "superlu_dist"] = "mumps"
+    #: "anderson": Anderson-accelerated modified Newton (GMRES-like, preconditioned by the last LU); "none": plain
+    acceleration: Literal["none", "anderson"] = "none"
 
 
 class InflationConfig(Section):

@@ -262,6 +262,7 @@ def build_heart(
         max_iterations=num.max_iterations,
         reuse_jacobian=num.reuse_jacobian,
         linear_solver=num.linear_solver,
+        acceleration=num.acceleration,
     )
     if active_law is not None:
         # the activations as possible multipliers (SPEC 8 activation inverse): S_a is linear in alpha

@@ -62,6 +62,25 @@ class NewtonOptions:
         Refresh ``K`` at least every this many solves.
     linear_solver : str
         PETSc direct solver package for ``K`` ("mumps" or "superlu_dist").
+    acceleration : str
+        "none": modified Newton, ``z_{k+1} = z_k + M^{-1}(-F(z_k))`` with ``M`` the bordered tangent of the last
+        factorization. "anderson": Anderson acceleration of that iteration (type II, depth
+        ``anderson_depth``): the step combines the last steps so that the linearised preconditioned residual is
+        least squares, i.e. GMRES preconditioned by the last LU factorization for a linear problem (Walker &
+        Ni 2011), built from the residuals Newton evaluates anyway (no extra residual or back-solve per
+        iteration). The tangent is then refreshed only when a solve needs ``refresh_iterations`` iterations or an
+        accelerated step fails to decrease the residual.
+    anderson_depth : int
+        Number of earlier steps the Anderson step combines.
+    refresh_iterations : int
+        With acceleration: a solve that needed more iterations than this refreshes ``K`` for the next one
+        (a refresh costs ~20 accelerated iterations: it is not worth taking inside a solve that converges).
+    stall_ratio : float
+        With acceleration: refresh ``K`` inside a solve when ``||R_{k+1}|| / ||R_k||`` exceeds this (or a step
+        is rejected, or half of ``max_iterations`` is used).
+    anderson_keep : bool
+        Keep the Anderson history across solves while the tangent is kept (the secant pairs are pairs of
+        iterates of one solve; they carry the tangent's change to the next load step).
     """
 
     rtol: float = 1e-7
@@ -73,6 +92,15 @@ class NewtonOptions:
     max_reuse: int = 50
     linear_solver: str = "mumps"
     residual_scale: float = 0.0
+    acceleration: str = "none"
+    anderson_depth: int = 5
+    refresh_iterations: int = 4
+    stall_ratio: float = 0.7
+    anderson_keep: bool = True
+
+    def __post_init__(self):
+        if self.acceleration not in ("none", "anderson"):
+            raise ValueError(f"acceleration must be 'none' or 'anderson' (got {self.acceleration!r})")
 
 
 @dataclass
@@ -84,8 +112,13 @@ class SolverStats:
     residual_assemblies: int = 0
     jacobian_assemblies: int = 0
     back_solves: int = 0
+    factorizations: int = 0
+    accelerated_steps: int = 0
+    rejected_steps: int = 0
     t_residual: float = 0.0
     t_jacobian: float = 0.0
+    t_factor: float = 0.0
+    t_solve: float = 0.0
     t_factor_solve: float = 0.0
     t_total: float = 0.0
     iterations_per_solve: list[int] = field(default_factory=list)
@@ -130,6 +163,8 @@ class BorderedNewton:
         self._scale: float | None = None
         self._X_for: tuple = ()
         self._multipliers: tuple = ()
+        self._anderson_history: list = []
+        self._anderson_for: tuple = ()
         self.trace: list | None = None  # set to [] to record (iteration, fresh, step, |R|, |R_new|, |g|)
         self.stats = SolverStats()
 
@@ -169,11 +204,17 @@ class BorderedNewton:
         self.A.assemble()
         if not self._factor_configured:
             self._configure_factor()
+        t1 = time.perf_counter()
+        self.stats.t_jacobian += t1 - t0
+        self.ksp.getPC().setUp()  # the numeric factorization (symbolic once, the pattern is fixed)
+        dt = time.perf_counter() - t1
+        self.stats.t_factor += dt
+        self.stats.t_factor_solve += dt
+        self.stats.factorizations += 1
         self._have_jacobian = True
         self._X_for = ()  # K^-1 G must be recomputed with the new factorization
         self._solves_since_refresh = 0
         self.stats.jacobian_assemblies += 1
-        self.stats.t_jacobian += time.perf_counter() - t0
 
     def _configure_factor(self) -> None:
         """MUMPS settings: a generous workspace margin and null-pivot detection instead of a crash."""
@@ -193,7 +234,9 @@ class BorderedNewton:
             raise SolverError(f"linear solve of the solid tangent failed (PETSc reason {reason})")
         out.ghostUpdate(addv=PETSc.InsertMode.INSERT, mode=PETSc.ScatterMode.FORWARD)
         self.stats.back_solves += 1
-        self.stats.t_factor_solve += time.perf_counter() - t0
+        dt = time.perf_counter() - t0
+        self.stats.t_solve += dt
+        self.stats.t_factor_solve += dt
 
     def _bordered_step(self, controlled: list[str], g: np.ndarray, dW: np.ndarray):
         """Newton increment ``(du, dp)`` of the bordered system via the Schur complement (module docstring)."""
@@ -220,6 +263,48 @@ class BorderedNewton:
                 self.du.axpy(dpm, self._X[m])
         self.du.scale(-1.0)
         return self.du, dp
+
+    def _anderson(self, history: list, previous, du: PETSc.Vec, dp: np.ndarray, p: np.ndarray):
+        """Replace the modified-Newton step ``f = (du, dp)`` at ``z = (u, p)`` by the Anderson step (type II).
+
+        ``history`` holds the differences ``(dz, df)`` of the last iterates and steps of this tangent,
+        ``previous`` the last ``(z, f)``. With ``dF`` the matrix of step differences, ``gamma`` minimises
+        ``|f - dF gamma|`` and the step becomes ``f - (dZ + dF) gamma``. The multipliers enter the inner product
+        weighted by ``|K^-1 G_m|``, the displacement a unit of each produces, so both parts are displacements.
+        Updates ``du`` in place; returns the new ``previous`` and the multiplier step.
+        """
+        o = self.options
+        z_u = self.mech.u.x.petsc_vec.getArray(readonly=True).copy()
+        f_u = du.getArray(readonly=True).copy()
+        z_p, f_p = p.copy(), np.asarray(dp, dtype=float).copy()
+        if previous is not None:
+            history.append((z_u - previous[0], z_p - previous[1], f_u - previous[2], f_p - previous[3]))
+            del history[: max(len(history) - o.anderson_depth, 0)]
+        new_previous = (z_u, z_p, f_u, f_p)
+        if not history:
+            return new_previous, dp
+        w2 = np.array([self._X[m].norm() ** 2 for m in self._multipliers]) if len(z_p) else np.zeros(0)
+        n = len(history)
+        local = np.empty((n, n + 1))
+        for i, hi in enumerate(history):
+            for j, hj in enumerate(history[: i + 1]):
+                local[i, j] = local[j, i] = float(hi[2] @ hj[2])
+            local[i, n] = float(hi[2] @ f_u)
+        comm = self.mech.geometry.mesh.comm
+        gram_b = comm.allreduce(local) if comm.size > 1 else local
+        for i, hi in enumerate(history):
+            for j, hj in enumerate(history):
+                gram_b[i, j] += float(np.sum(w2 * hi[3] * hj[3]))
+            gram_b[i, n] += float(np.sum(w2 * hi[3] * f_p))
+        gamma = np.linalg.pinv(gram_b[:, :n], rcond=1e-12, hermitian=True) @ gram_b[:, n]
+        step_u, step_p = f_u.copy(), f_p.copy()
+        for gi, (dz_u, dz_p, df_u, df_p) in zip(gamma, history, strict=True):
+            step_u -= gi * (dz_u + df_u)
+            step_p -= gi * (dz_p + df_p)
+        du.getArray()[:] = step_u
+        du.ghostUpdate(addv=PETSc.InsertMode.INSERT, mode=PETSc.ScatterMode.FORWARD)
+        self.stats.accelerated_steps += 1
+        return new_previous, step_p
 
     def _load_scale(self) -> float:
         """Norm of the load vector of 1 kPa on every endocardium: the residual's natural scale."""
@@ -291,6 +376,12 @@ class BorderedNewton:
             # residual and constraint violation, each relative to its tolerance scale
             return (rn / r_ref) ** 2 + o.rtol**2 / o.vtol**2 * float(np.sum((g_ / np.maximum(np.abs(W_), 1.0)) ** 2))
 
+        accelerate = o.acceleration == "anderson"
+        # secant pairs of earlier solves stay valid while the tangent (the preconditioner) is the same
+        if not (o.anderson_keep and self._have_jacobian) or tuple(names) != self._anderson_for:
+            self._anderson_history = []
+        self._anderson_for = tuple(names)
+        anderson, previous = (self._anderson_history if accelerate else None), None
         it = 0
         while True:
             if not np.isfinite(rnorm) or not np.all(np.isfinite(g)):
@@ -306,7 +397,12 @@ class BorderedNewton:
             fresh = not self._have_jacobian
             if fresh:
                 self._jacobian()
+                self._anderson_history = []  # the steps of another tangent do not mix
+                anderson = self._anderson_history if accelerate else None
+                previous = None
             du, dp = self._bordered_step(controlled, g, dW)
+            if accelerate:
+                previous, dp = self._anderson(anderson, previous, du, dp, p)
             # --- update; a stale tangent that fails is refreshed, a fresh one backtracks ---------------------
             u_old = u.x.petsc_vec.copy()
             p_old = p.copy()
@@ -340,10 +436,17 @@ class BorderedNewton:
                 step *= 0.5
             u_old.destroy()
             # poor contraction (or a rejected stale step): fresh tangent at the next iteration
-            if merit(new_rnorm, g, W) > o.refresh_ratio**2 * old_merit:
+            ratio = merit(new_rnorm, g, W) / old_merit
+            if not accelerate and ratio > o.refresh_ratio**2:
                 self._have_jacobian = False
+            elif accelerate and (ratio > o.stall_ratio**2 or it >= o.max_iterations // 2):
+                self._have_jacobian = False  # stalled (or rejected) accelerated step: fresh tangent now
+            if ratio >= 1.0:
+                self.stats.rejected_steps += 1
             rnorm = new_rnorm
         self._solves_since_refresh += 1
+        if accelerate and it > o.refresh_iterations:
+            self._have_jacobian = False  # the tangent has aged: a fresh one for the next solve
         self.stats.solves += 1
         self.stats.iterations += it
         self.stats.iterations_per_solve.append(it)

@@ -1,0 +1,96 @@
+"""The bordered Newton solver's paths: modified Newton (the old path) and its Anderson acceleration."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import heartpatch  # noqa: F401
+import dolfinx.fem as fem
+from heartpatch.config import CaseConfig
+from heartpatch.geometry import LVParameters, lv_ellipsoid
+from heartpatch.inflation import inflate, inflate_to_volume
+from heartpatch.mechanics import CardiacMechanics
+from heartpatch.solver import BorderedNewton, NewtonOptions
+
+from test_mechanics import neo_hookean
+
+LV = LVParameters(r_short_endo=10.0, r_short_epi=15.0, r_long_endo=20.0, r_long_epi=25.0)
+
+
+@pytest.fixture(scope="module")
+def geometry(tmp_path_factory):
+    return lv_ellipsoid(LV, resolution="coarse", cache_dir=tmp_path_factory.mktemp("cache"))
+
+
+def _stale_solve(geometry, mu, options, controlled):
+    """Solve at mu = 10 kPa, then at mu = 17 kPa reusing the first tangent (a poor preconditioner: modified
+    Newton contracts by ~0.7 per iteration). ``controlled``: the LV volume is held (pressure a multiplier)."""
+    mu.value = 10.0
+    mech = CardiacMechanics(geometry, lambda F: neo_hookean(F, mu=mu), degree=1)
+    solver = BorderedNewton(mech, options)
+    mech.set_pressures({"LV": 0.5})
+    solver.solve()
+    V = mech.cavity_volume("LV")
+    mu.value = 17.0
+    solver.stats = type(solver.stats)()
+    if controlled:
+        target = 1.02 * V
+        solver.solve(["LV"], lambda p: (np.array([target]), np.zeros((1, 1))))
+    else:
+        solver.solve()
+    return mech.u.x.array.copy(), mech.pressures()["LV"], solver.stats
+
+
+KEEP = dict(rtol=1e-10, refresh_ratio=0.99, stall_ratio=0.99, refresh_iterations=10**6, max_iterations=80)
+
+
+@pytest.mark.parametrize("controlled", [False, True])
+def test_anderson_reaches_the_newton_solution_in_fewer_iterations_on_a_stale_tangent(geometry, controlled):
+    """With the same stale factorization, the accelerated path converges to the full-Newton state (displacement
+    and multiplier) in far fewer iterations than modified Newton, with no extra back-solve per iteration."""
+    mu = fem.Constant(geometry.mesh, 10.0)
+    u_full, p_full, _ = _stale_solve(geometry, mu, NewtonOptions(reuse_jacobian=False, rtol=1e-10), controlled)
+    u_mod, p_mod, st_mod = _stale_solve(geometry, mu, NewtonOptions(**KEEP), controlled)
+    u_aa, p_aa, st_aa = _stale_solve(geometry, mu, NewtonOptions(acceleration="anderson", **KEEP), controlled)
+    scale = np.abs(u_full).max()
+    assert np.abs(u_mod - u_full).max() <= 1e-6 * scale
+    assert np.abs(u_aa - u_full).max() <= 1e-6 * scale
+    assert p_aa == pytest.approx(p_full, rel=1e-6)
+    assert st_mod.factorizations == st_aa.factorizations == 0  # both only back-solve with the old factorization
+    assert st_mod.iterations >= 15
+    assert st_aa.iterations <= 0.5 * st_mod.iterations
+    assert st_aa.back_solves <= st_aa.iterations + 1
+    assert st_aa.accelerated_steps > 0
+
+
+def test_both_paths_reach_the_same_inflated_state(geometry):
+    """Pressure then volume control with the default refresh policies: the same state as full Newton; the
+    time split adds up."""
+    states, stats = [], []
+    for options in (NewtonOptions(reuse_jacobian=False), NewtonOptions(), NewtonOptions(acceleration="anderson")):
+        mech = CardiacMechanics(geometry, neo_hookean, degree=1)
+        solver = BorderedNewton(mech, options)
+        inflate(mech, solver, {"LV": 2.0}, steps=3)
+        inflate_to_volume(mech, solver, {"LV": 1.15 * mech.cavity_volume("LV")}, steps=3)
+        states.append((mech.u.x.array.copy(), mech.pressures()["LV"]))
+        stats.append(solver.stats)
+    (u_full, p_full), *others = states
+    for u, p in others:
+        assert np.abs(u - u_full).max() <= 1e-6 * np.abs(u_full).max()
+        assert p == pytest.approx(p_full, rel=1e-6)
+    for st in stats:
+        assert st.factorizations == st.jacobian_assemblies
+        assert st.t_factor_solve == pytest.approx(st.t_factor + st.t_solve)
+
+
+def test_acceleration_option_round_trips_and_is_validated():
+    cfg = CaseConfig.model_validate({"numerics": {"acceleration": "anderson"}})
+    assert cfg.numerics.acceleration == "anderson"
+    again = CaseConfig.model_validate(cfg.model_dump(mode="json"))
+    assert again.numerics.acceleration == "anderson"
+    assert CaseConfig.model_validate({}).numerics.acceleration == "none"
+    with pytest.raises(ValueError):
+        CaseConfig.model_validate({"numerics": {"acceleration": "gmres"}})
+    with pytest.raises(ValueError, match="acceleration"):
+        NewtonOptions(acceleration="broyden")
