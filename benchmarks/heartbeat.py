@@ -14,6 +14,11 @@ Both run the stored calibrated healthy heart (``heartpatch/data/calibration/heal
 multipliers, alpha(t) table, 0D initial pressures) with the resolution and degree overridden.
 
     python benchmarks/heartbeat.py [--resolution default] [--ranks 1,2] [--max-cycles 8]
+
+Solver paths side by side (old modified Newton vs the Anderson-accelerated path, predictors, quadrature) on the
+same heart, written to benchmarks/results/heartbeat_paths.{json,md} (one table per resolution and rank count):
+
+    python benchmarks/heartbeat.py --paths old,anderson+quadratic --resolution coarse --ranks 1 [--concurrent]
 """
 
 from __future__ import annotations
@@ -39,8 +44,11 @@ def worker(args) -> None:
     from heartpatch.study_runs import build_activation, build_circulation, cycle_metrics, heartbeat_traces
 
     comm = MPI.COMM_WORLD
-    cfg = with_overrides(load_case(default_calibration_dir() / "healthy.toml"),
-                         {"geometry.resolution": args.resolution, "numerics.degree": args.degree}, "benchmark")  # fmt: skip
+    overrides = {"geometry.resolution": args.resolution, "numerics.degree": args.degree,
+                 "numerics.acceleration": args.acceleration}  # fmt: skip
+    if args.quadrature_degree:
+        overrides["numerics.quadrature_degree"] = args.quadrature_degree
+    cfg = with_overrides(load_case(default_calibration_dir() / "healthy.toml"), overrides, "benchmark")
     t0 = time.perf_counter()
     heart = build_heart(cfg, comm)
     t_build = time.perf_counter() - t0
@@ -48,10 +56,17 @@ def worker(args) -> None:
     h = cfg.heartbeat
     hb = CoupledHeartbeat(heart.mechanics, heart.solver, heart.alpha, build_activation(cfg, circ.params), circ,
                           TimeStepping(h.dt_active, h.dt_passive, h.dt_min))  # fmt: skip
+    hb.predictor = args.predictor
+    t_run = time.perf_counter()
     r = hb.run(max_cycles=args.max_cycles, tol=1e-3, prefit=not args.no_prefit, accelerate=not args.no_accelerate)
     traces = heartbeat_traces(hb)
     sl = slice(r.cycle_start_index[-1], len(traces["t"]))
+    t_run = time.perf_counter() - t_run
     st = heart.solver.stats
+    import resource
+
+    peak = comm.allreduce(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, op=MPI.MAX) / 1024.0
+    peak_total = comm.allreduce(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, op=MPI.SUM) / 1024.0
     data = {
         "ranks": comm.size,
         "resolution": args.resolution,
@@ -73,6 +88,23 @@ def worker(args) -> None:
         "t_jacobian_seconds": st.t_jacobian,
         "t_factor_solve_seconds": st.t_factor_solve,
         "metrics_last_cycle": cycle_metrics(traces, sl),
+        "acceleration": args.acceleration,
+        "predictor": args.predictor,
+        "quadrature_degree": cfg.numerics.quadrature_degree,
+        "run_seconds": t_run,
+        "steps_total": len(r.t) - 1,
+        "solves": st.solves,
+        "newton_iterations": st.iterations,
+        "accelerated_steps": st.accelerated_steps,
+        "rejected_steps": st.rejected_steps,
+        "residual_assemblies": st.residual_assemblies,
+        "back_solves": st.back_solves,
+        "factorizations": st.factorizations,
+        "t_factor_seconds": st.t_factor,
+        "t_solve_seconds": st.t_solve,
+        "t_solver_seconds": st.t_total,
+        "peak_rss_mb_max_rank": peak,
+        "peak_rss_mb_all_ranks": peak_total,
     }
     if comm.rank == 0:
         Path(args.json).write_text(json.dumps(data, indent=2))
@@ -84,6 +116,102 @@ PERIODICITY_RUNS = [
     ("defect-corrected surrogate, no prefit", ["--no-prefit"]),
     ("none", ["--no-prefit", "--no-accelerate"]),
 ]
+
+
+#: solver paths compared by ``--paths`` (the first is the reference of the metric differences)
+PATHS = {
+    "old": ["--acceleration", "none", "--predictor", "linear"],
+    "anderson": ["--acceleration", "anderson", "--predictor", "linear"],
+    "anderson+quadratic": ["--acceleration", "anderson", "--predictor", "quadratic"],
+    "quadratic": ["--acceleration", "none", "--predictor", "quadratic"],
+    "old-q3": ["--acceleration", "none", "--predictor", "linear", "--quadrature-degree", "3"],
+}
+
+
+def _metric_diff(a: dict, b: dict) -> float:
+    """Largest relative difference of the healthy metrics (both ventricles) of ``b`` against ``a``."""
+    worst = 0.0
+    for c in ("LV", "RV"):
+        for k, va in a[c].items():
+            vb = b[c].get(k)
+            if isinstance(va, (int, float)) and isinstance(vb, (int, float)) and not k.startswith("t_"):
+                worst = max(worst, abs(vb - va) / max(abs(va), 1e-300))
+    return worst
+
+
+def paths_table(runs: list[dict], title: str) -> list[str]:
+    ref = runs[0]["metrics_last_cycle"]
+    lines = [
+        f"## {title}\n",
+        "| path | ranks | dofs | cycles | s per beat | run s | steps | Newton its/step | accelerated steps | "
+        "back-solves | factorizations | residual s | Jacobian s | factor s | solve s | peak MB (rank max) | "
+        "LV SV mL | LV EF | LV peak mmHg | RV SV mL | max rel. metric diff vs first |",
+        "|" + "---|" * 21,
+    ]
+    for r in runs:
+        m = r["metrics_last_cycle"]
+        secs = sum(r["seconds_per_cycle"]) / len(r["seconds_per_cycle"])
+        lines.append(
+            f"| {r['path']} | {r['ranks']} | {r['dofs']} | {r['cycles']} | {secs:.1f} | {r['run_seconds']:.1f} | "
+            f"{r['steps_total']} | {r['newton_iterations_per_step']:.2f} | {r['accelerated_steps']} | {r['back_solves']} | "
+            f"{r['factorizations']} | {r['t_residual_seconds']:.1f} | {r['t_jacobian_seconds']:.1f} | "
+            f"{r['t_factor_seconds']:.1f} | {r['t_solve_seconds']:.1f} | {r['peak_rss_mb_max_rank']:.0f} | "
+            f"{m['LV']['sv_ml']:.4f} | {m['LV']['ef']:.5f} | {m['LV']['p_peak_mmhg']:.3f} | {m['RV']['sv_ml']:.4f} | "
+            f"{_metric_diff(ref, m):.1e} |"
+        )
+    lines.append("\nCounts and seconds are totals over the prefit and all cycles run; 'Newton its/step' is per solve. "
+                 "Paths run " + ("concurrently (the same machine load)" if runs[0].get("concurrent") else
+                                 "one after the other") + "; seconds are noisy on the shared machine, counts are not.")
+    return lines
+
+
+def run_paths(args) -> None:
+    """Run the solver paths ``args.paths`` on the same heart and write benchmarks/results/heartbeat_paths.*"""
+    import subprocess
+
+    names = args.paths.split(",")
+    unknown = [n for n in names if n not in PATHS]
+    if unknown:
+        raise SystemExit(f"unknown path(s) {unknown}; known: {sorted(PATHS)}")
+    ranks = int(args.ranks.split(",")[0])
+    with tempfile.TemporaryDirectory() as tmp:
+        common = ["--resolution", args.resolution, "--degree", str(args.degree), "--max-cycles", str(args.max_cycles)]
+        if args.concurrent:
+            import os
+
+            mpiexec = str(Path(sys.executable).with_name("mpiexec"))
+            env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1")
+            procs = []
+            for n in names:
+                cmd = [sys.executable, __file__, "--worker", "--json", str(Path(tmp) / f"{n}.json"), *common, *PATHS[n]]
+                if ranks > 1:
+                    cmd = [mpiexec, "-n", str(ranks), *cmd]
+                procs.append(subprocess.Popen(cmd, env=env))
+            for p in procs:
+                if p.wait() != 0:
+                    raise SystemExit("a path worker failed")
+            runs = []
+            for n in names:
+                r = json.loads((Path(tmp) / f"{n}.json").read_text())
+                r.update(commit=_common.commit(), date=time.strftime("%Y-%m-%d %H:%M:%S"), concurrent=True)
+                runs.append(r)
+        else:
+            runs = [_common.run_worker(__file__, ranks, [*common, *PATHS[n]], Path(tmp) / f"{n}.json") for n in names]
+        for n, r in zip(names, runs, strict=True):
+            r["path"] = n
+    out = _common.RESULTS / "heartbeat_paths.json"
+    previous = json.loads(out.read_text()) if out.exists() else {}
+    key = f"{args.resolution}-P{args.degree}-{ranks}rank"
+    tables = dict(previous.get("tables", {}))
+    tables[key] = {"machine": _common.machine(), "runs": runs}
+    data = {"benchmark": "heartbeat solver paths", "tables": tables}
+    lines = ["# Heartbeat solver paths: old (modified Newton) vs new, the same heart in one invocation\n"]
+    for k, t in tables.items():
+        rs = t["runs"]
+        lines.append(f"machine: {t['machine']}; commit {rs[0].get('commit', '?')}\n")
+        lines += paths_table(rs, f"{k}: calibrated healthy BiV, quasi-static, from rest until periodic (default start)")
+        lines.append("")
+    _common.write("heartbeat_paths", data, "\n".join(lines) + "\n")
 
 
 def main() -> None:
@@ -99,11 +227,19 @@ def main() -> None:
     ap.add_argument("--periodicity-cycles", type=int, default=7)
     ap.add_argument("--skip-speed", action="store_true")
     ap.add_argument("--skip-periodicity", action="store_true")
+    ap.add_argument("--acceleration", default="none", help="worker: numerics.acceleration")
+    ap.add_argument("--predictor", default="linear", help="worker: the heartbeat's predictor")
+    ap.add_argument("--quadrature-degree", type=int, default=0, help="worker: numerics.quadrature_degree (0: default)")
+    ap.add_argument("--paths", help=f"compare these solver paths (comma-separated, of {sorted(PATHS)}) on one heart "
+                    "(the first rank count of --ranks) and write heartbeat_paths.{json,md}")  # fmt: skip
+    ap.add_argument("--concurrent", action="store_true", help="with --paths: run the paths at the same time")
     ap.add_argument("--include", action="append", default=[], metavar="JSON",
                     help="a worker's JSON measured earlier (with 'method': a periodicity run), listed with these runs")
     args = ap.parse_args()
     if args.worker:
         return worker(args)
+    if args.paths:
+        return run_paths(args)
     ranks = [int(r) for r in args.ranks.split(",")]
     earlier = [json.loads(Path(f).read_text()) for f in args.include]
     speed = [r for r in earlier if "method" not in r]

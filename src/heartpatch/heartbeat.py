@@ -187,6 +187,9 @@ class CoupledHeartbeat:
         self.first_step = True
         self.at_rest = True  # False once a checkpoint was loaded
         self._previous = None  # (u, p, dt) of the step before the current state, for the predictor
+        self._before_previous = None  # (u, p, dt) of the step before that (quadratic predictor)
+        #: "linear" or "quadratic" extrapolation in time of u and the pressures from the last converged steps
+        self.predictor = "linear"
         self.stops: list[float] = []  # times within the cycle (s) that steps must land on (field output)
         self.result = HeartbeatResult()
 
@@ -223,7 +226,7 @@ class CoupledHeartbeat:
         return self.mech.u.x.array.copy(), self.mech.pressures(), self.x.copy(), hist
 
     def _restore(self, saved):
-        self._previous = None
+        self._previous = self._before_previous = None
         u, p, x, hist = saved
         self.mech.u.x.array[:] = u
         self.mech.u.x.scatter_forward()
@@ -263,22 +266,37 @@ class CoupledHeartbeat:
         self.x = final.state_np1
         self.t = t_new
         self.first_step = False
+        self._before_previous = self._previous
         self._previous = (u_n, p_n, dt)
         if self.mech.dynamics is not None:
             self.mech.dynamics.advance(self.mech.pressures())
         return its
 
     def _predict(self, dt: float) -> None:
-        """Linear extrapolation of u and p from the last two steps: a start close to the solution."""
+        """Extrapolation of u and p in time from the last converged steps: a start close to the solution.
+
+        ``predictor = "linear"``: from the last two states; "quadratic": the Lagrange parabola through the last
+        three (linear while only two are known).
+        """
         if self._previous is None:
             return
         u_prev, p_prev, dt_prev = self._previous
-        r = dt / dt_prev
         u = self.mech.u.x.array
-        u[:] = u + r * (u - u_prev)
-        self.mech.u.x.scatter_forward()
         p = self.mech.pressures()
-        self.mech.set_pressures({c: p[c] + r * (p[c] - p_prev[c]) for c in p})
+        if self.predictor == "quadratic" and self._before_previous is not None:
+            u_pp, p_pp, dt_pp = self._before_previous
+            # times relative to t_n: t_{n-2} = -(dt_prev + dt_pp), t_{n-1} = -dt_prev, t_n = 0; evaluate at dt
+            t0, t1, t2 = -(dt_prev + dt_pp), -dt_prev, 0.0
+            w0 = (dt - t1) * (dt - t2) / ((t0 - t1) * (t0 - t2))
+            w1 = (dt - t0) * (dt - t2) / ((t1 - t0) * (t1 - t2))
+            w2 = (dt - t0) * (dt - t1) / ((t2 - t0) * (t2 - t1))
+            u[:] = w2 * u + w1 * u_prev + w0 * u_pp
+            self.mech.set_pressures({c: w2 * p[c] + w1 * p_prev[c] + w0 * p_pp[c] for c in p})
+        else:
+            r = dt / dt_prev
+            u[:] = u + r * (u - u_prev)
+            self.mech.set_pressures({c: p[c] + r * (p[c] - p_prev[c]) for c in p})
+        self.mech.u.x.scatter_forward()
 
     # --- restart ---------------------------------------------------------------------------------------------
     def save(self, path, **extra) -> None:
@@ -338,7 +356,7 @@ class CoupledHeartbeat:
         self.t = 0.0
         self.first_step = bool(state.get("first_step", False))
         self.at_rest = False
-        self._previous = None
+        self._previous = self._before_previous = None
         self.solver.invalidate_jacobian()
         if resume:
             r = self.result = HeartbeatResult()
@@ -565,7 +583,7 @@ class CoupledHeartbeat:
         except SolverError:
             self._restore(saved)
             return False
-        self._previous = None
+        self._previous = self._before_previous = None
         return True
 
     def run(
