@@ -94,3 +94,43 @@ def test_acceleration_option_round_trips_and_is_validated():
         CaseConfig.model_validate({"numerics": {"acceleration": "gmres"}})
     with pytest.raises(ValueError, match="acceleration"):
         NewtonOptions(acceleration="broyden")
+
+
+class _FakeMechanics:
+    """Just what CoupledHeartbeat._predict touches: u.x.array (+ scatter_forward) and the pressures."""
+
+    def __init__(self, u, p):
+        from types import SimpleNamespace
+
+        self.u = SimpleNamespace(x=SimpleNamespace(array=np.array(u, dtype=float), scatter_forward=lambda: None))
+        self._p = dict(p)
+
+    def pressures(self):
+        return dict(self._p)
+
+    def set_pressures(self, p):
+        self._p.update(p)
+
+
+@pytest.mark.parametrize("predictor, exact_degree", [("linear", 1), ("quadratic", 2)])
+def test_predictor_is_exact_for_polynomials_of_its_degree(predictor, exact_degree):
+    """Extrapolation over unequal steps: exact for a path of the predictor's degree in t, not for one more."""
+    from heartpatch.heartbeat import CoupledHeartbeat
+
+    times = [0.0, 0.02, 0.025, 0.03]  # t_{n-2}, t_{n-1}, t_n, t_{n+1}
+
+    def path(t, degree):
+        x = np.linspace(0.0, 1.0, 7)
+        return (1.0 + x) * t + (degree >= 2) * 30.0 * x * t**2 + (degree >= 3) * 500.0 * t**3
+
+    for degree, exact in ((exact_degree, True), (exact_degree + 1, False)):
+        hb = object.__new__(CoupledHeartbeat)
+        hb.predictor = predictor
+        hb.mech = _FakeMechanics(path(times[2], degree), {"LV": float(path(times[2], degree)[3])})
+        hb._before_previous = (path(times[0], degree), {"LV": float(path(times[0], degree)[3])}, times[1] - times[0])
+        hb._previous = (path(times[1], degree), {"LV": float(path(times[1], degree)[3])}, times[2] - times[1])
+        hb._predict(times[3] - times[2])
+        want = path(times[3], degree)
+        err = np.abs(hb.mech.u.x.array - want).max()
+        assert (err < 1e-12) == exact, (predictor, degree, err)
+        assert (abs(hb.mech.pressures()["LV"] - want[3]) < 1e-12) == exact
