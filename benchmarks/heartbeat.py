@@ -44,6 +44,10 @@ def worker(args) -> None:
     from heartpatch.study_runs import build_activation, build_circulation, cycle_metrics, heartbeat_traces
 
     comm = MPI.COMM_WORLD
+    if args.jit == "fast":
+        import heartpatch.mechanics as mechanics
+
+        mechanics.DEFAULT_JIT_OPTIONS = mechanics.FAST_JIT_OPTIONS
     overrides = {"geometry.resolution": args.resolution, "numerics.degree": args.degree,
                  "numerics.acceleration": args.acceleration}  # fmt: skip
     if args.quadrature_degree:
@@ -91,6 +95,7 @@ def worker(args) -> None:
         "acceleration": args.acceleration,
         "predictor": args.predictor,
         "quadrature_degree": cfg.numerics.quadrature_degree,
+        "jit": args.jit,
         "run_seconds": t_run,
         "steps_total": len(r.t) - 1,
         "solves": st.solves,
@@ -124,6 +129,7 @@ PATHS = {
     "anderson": ["--acceleration", "anderson", "--predictor", "linear"],
     "anderson+quadratic": ["--acceleration", "anderson", "--predictor", "quadratic"],
     "quadratic": ["--acceleration", "none", "--predictor", "quadratic"],
+    "anderson+quadratic+fastjit": ["--acceleration", "anderson", "--predictor", "quadratic", "--jit", "fast"],
     "old-q3": ["--acceleration", "none", "--predictor", "linear", "--quadrature-degree", "3"],
 }
 
@@ -134,7 +140,7 @@ def _metric_diff(a: dict, b: dict) -> float:
     for c in ("LV", "RV"):
         for k, va in a[c].items():
             vb = b[c].get(k)
-            if isinstance(va, (int, float)) and isinstance(vb, (int, float)) and not k.startswith("t_"):
+            if isinstance(va, (int, float)) and isinstance(vb, (int, float)):
                 worst = max(worst, abs(vb - va) / max(abs(va), 1e-300))
     return worst
 
@@ -229,6 +235,7 @@ def main() -> None:
     ap.add_argument("--skip-periodicity", action="store_true")
     ap.add_argument("--acceleration", default="none", help="worker: numerics.acceleration")
     ap.add_argument("--predictor", default="linear", help="worker: the heartbeat's predictor")
+    ap.add_argument("--jit", default="default", choices=["default", "fast"], help="worker: JIT flags of R and K")
     ap.add_argument("--quadrature-degree", type=int, default=0, help="worker: numerics.quadrature_degree (0: default)")
     ap.add_argument("--paths", help=f"compare these solver paths (comma-separated, of {sorted(PATHS)}) on one heart "
                     "(the first rank count of --ranks) and write heartbeat_paths.{json,md}")  # fmt: skip

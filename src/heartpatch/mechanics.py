@@ -45,6 +45,16 @@ from heartpatch.errors import MissingTagError
 #: Endocardial surface tag of each cavity.
 CAVITY_TAGS = {"LV": "LV_ENDO", "RV": "RV_ENDO"}
 
+#: JIT options of the residual and tangent kernels (the assembly hot spots); ``None``: DOLFINx's default
+#: (``-O2 -g0``). :data:`FAST_JIT_OPTIONS` is measured in benchmarks/heartbeat.py (``--jit fast``).
+DEFAULT_JIT_OPTIONS: dict | None = None
+#: -O3 for the host CPU and the value-safe parts of -ffast-math (no -ffinite-math-only: a diverged state must
+#: still show as NaN/Inf); reassociation changes the kernels' sums at round-off level only.
+FAST_JIT_OPTIONS = {
+    "cffi_extra_compile_args": ["-O3", "-march=native", "-fno-math-errno", "-fno-trapping-math",
+                                "-fassociative-math", "-fno-signed-zeros", "-freciprocal-math"]  # fmt: skip
+}
+
 StressFunction = Callable[[ufl.core.expr.Expr], ufl.core.expr.Expr]
 
 
@@ -269,8 +279,8 @@ class CardiacMechanics:
         self.multiplier = dict(self.pressure)
         w = 1.0 if self.dynamics is None else 1.0 - self.dynamics.alpha_f  # d p_eval / d p_{n+1}
         self.multiplier_load = {c: fem.form(w * f) for c, f in self._G_forms.items()}
-        self.R = fem.form(self.residual_form)
-        self.K = fem.form(self.jacobian_form)
+        self.R = fem.form(self.residual_form, jit_options=DEFAULT_JIT_OPTIONS)
+        self.K = fem.form(self.jacobian_form, jit_options=DEFAULT_JIT_OPTIONS)
         self.G = {c: fem.form(f) for c, f in self._G_forms.items()}
         self.volume_forms = {c: fem.form(f) for c, f in self._V_forms.items()}
         self.bcs = [self._fixed_base()]

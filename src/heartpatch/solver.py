@@ -20,6 +20,14 @@ Where the time goes: assembling ``K`` costs ~30x a residual and factorizing it ~
 (measured, P2). So by default ``K`` and its factorization are kept across Newton iterations *and* solves
 (modified Newton) and refreshed only when the contraction of the residual gets poor, when the residual grows,
 or after ``max_reuse`` solves; the bordered Schur step is always exact in the constraint.
+
+``acceleration="anderson"`` keeps that iteration and its cost (one residual and one back-solve per iteration)
+but combines each step with the last few (Anderson acceleration, type II): on a linear problem this is GMRES
+preconditioned by the last factorization, on the nonlinear one a multisecant quasi-Newton update of the stale
+tangent. The secant pairs stay valid while the factorization does, so they are carried from one load or time
+step to the next; the factorization is then refreshed only when a solve needed more than
+``refresh_iterations`` iterations or an iteration stalls. The converged state is the same (the residual and the
+tolerances do not change); calibrated coarse heart, prefit + one beat: see benchmarks/results/heartbeat_paths.md.
 """
 
 from __future__ import annotations
