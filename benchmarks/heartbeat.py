@@ -61,6 +61,7 @@ def worker(args) -> None:
     hb = CoupledHeartbeat(heart.mechanics, heart.solver, heart.alpha, build_activation(cfg, circ.params), circ,
                           TimeStepping(h.dt_active, h.dt_passive, h.dt_min))  # fmt: skip
     hb.predictor = args.predictor
+    heart.solver.options.blr_tolerance = args.blr
     t_run = time.perf_counter()
     r = hb.run(max_cycles=args.max_cycles, tol=1e-3, prefit=not args.no_prefit, accelerate=not args.no_accelerate)
     traces = heartbeat_traces(hb)
@@ -96,6 +97,7 @@ def worker(args) -> None:
         "predictor": args.predictor,
         "quadrature_degree": cfg.numerics.quadrature_degree,
         "jit": args.jit,
+        "blr_tolerance": args.blr,
         "run_seconds": t_run,
         "steps_total": len(r.t) - 1,
         "solves": st.solves,
@@ -130,6 +132,8 @@ PATHS = {
     "anderson+quadratic": ["--acceleration", "anderson", "--predictor", "quadratic"],
     "quadratic": ["--acceleration", "none", "--predictor", "quadratic"],
     "anderson+quadratic+fastjit": ["--acceleration", "anderson", "--predictor", "quadratic", "--jit", "fast"],
+    "anderson+quadratic+blr": ["--acceleration", "anderson", "--predictor", "quadratic", "--blr", "1e-5"],
+    "new": ["--acceleration", "anderson", "--predictor", "quadratic", "--jit", "fast", "--blr", "1e-5"],
     "old-q3": ["--acceleration", "none", "--predictor", "linear", "--quadrature-degree", "3"],
 }
 
@@ -236,6 +240,7 @@ def main() -> None:
     ap.add_argument("--acceleration", default="none", help="worker: numerics.acceleration")
     ap.add_argument("--predictor", default="linear", help="worker: the heartbeat's predictor")
     ap.add_argument("--jit", default="default", choices=["default", "fast"], help="worker: JIT flags of R and K")
+    ap.add_argument("--blr", type=float, default=0.0, help="worker: MUMPS BLR dropping tolerance (0: exact LU)")
     ap.add_argument("--quadrature-degree", type=int, default=0, help="worker: numerics.quadrature_degree (0: default)")
     ap.add_argument("--paths", help=f"compare these solver paths (comma-separated, of {sorted(PATHS)}) on one heart "
                     "(the first rank count of --ranks) and write heartbeat_paths.{json,md}")  # fmt: skip
