@@ -162,7 +162,7 @@ def paths_table(runs: list[dict], title: str) -> list[str]:
         m = r["metrics_last_cycle"]
         secs = sum(r["seconds_per_cycle"]) / len(r["seconds_per_cycle"])
         lines.append(
-            f"| {r['path']} | {r['ranks']} | {r['dofs']} | {r['cycles']} | {secs:.1f} | {r['run_seconds']:.1f} | "
+            f"| {r['path']}{' (separate run)' if r.get('separate') else ''} | {r['ranks']} | {r['dofs']} | {r['cycles']} | {secs:.1f} | {r['run_seconds']:.1f} | "
             f"{r['steps_total']} | {r['newton_iterations_per_step']:.2f} | {r['accelerated_steps']} | {r['back_solves']} | "
             f"{r['factorizations']} | {r['t_residual_seconds']:.1f} | {r['t_jacobian_seconds']:.1f} | "
             f"{r['t_factor_seconds']:.1f} | {r['t_solve_seconds']:.1f} | {r['peak_rss_mb_max_rank']:.0f} | "
@@ -209,11 +209,18 @@ def run_paths(args) -> None:
             runs = [_common.run_worker(__file__, ranks, [*common, *PATHS[n]], Path(tmp) / f"{n}.json") for n in names]
         for n, r in zip(names, runs, strict=True):
             r["path"] = n
+    key = f"{args.resolution}-P{args.degree}-{ranks}rank"
+    write_paths({key: {"machine": _common.machine(), "runs": runs}})
+
+
+def write_paths(new_tables: dict, added: dict | None = None) -> None:
+    """Merge tables (and runs measured separately, ``added = {table key: [run, ...]}``) into heartbeat_paths.*"""
     out = _common.RESULTS / "heartbeat_paths.json"
     previous = json.loads(out.read_text()) if out.exists() else {}
-    key = f"{args.resolution}-P{args.degree}-{ranks}rank"
     tables = dict(previous.get("tables", {}))
-    tables[key] = {"machine": _common.machine(), "runs": runs}
+    tables.update(new_tables)
+    for k, rs in (added or {}).items():
+        tables[k]["runs"] = [r for r in tables[k]["runs"] if r["path"] not in {a["path"] for a in rs}] + rs
     data = {"benchmark": "heartbeat solver paths", "tables": tables}
     lines = ["# Heartbeat solver paths: old (modified Newton) vs new, the same heart in one invocation\n"]
     for k, t in tables.items():
@@ -244,6 +251,8 @@ def main() -> None:
     ap.add_argument("--quadrature-degree", type=int, default=0, help="worker: numerics.quadrature_degree (0: default)")
     ap.add_argument("--paths", help=f"compare these solver paths (comma-separated, of {sorted(PATHS)}) on one heart "
                     "(the first rank count of --ranks) and write heartbeat_paths.{json,md}")  # fmt: skip
+    ap.add_argument("--add-path", action="append", default=[], metavar="KEY:PATH=JSON",
+                    help="add a worker's JSON as path PATH to the heartbeat_paths table KEY (e.g. coarse-P2-1rank)")
     ap.add_argument("--concurrent", action="store_true", help="with --paths: run the paths at the same time")
     ap.add_argument("--include", action="append", default=[], metavar="JSON",
                     help="a worker's JSON measured earlier (with 'method': a periodicity run), listed with these runs")
@@ -252,6 +261,15 @@ def main() -> None:
         return worker(args)
     if args.paths:
         return run_paths(args)
+    if args.add_path:
+        # a path measured by a separate worker run, listed in an existing table: KEY:PATH=JSON
+        added = {}
+        for spec in args.add_path:
+            key, rest = spec.split(":", 1)
+            name, f = rest.split("=", 1)
+            added.setdefault(key, []).append({**json.loads(Path(f).read_text()), "path": name, "separate": True,
+                                              "commit": _common.commit()})  # fmt: skip
+        return write_paths({}, added)
     ranks = [int(r) for r in args.ranks.split(",")]
     earlier = [json.loads(Path(f).read_text()) for f in args.include]
     speed = [r for r in earlier if "method" not in r]
