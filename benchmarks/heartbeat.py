@@ -153,16 +153,17 @@ def paths_table(runs: list[dict], title: str) -> list[str]:
     ref = runs[0]["metrics_last_cycle"]
     lines = [
         f"## {title}\n",
-        "| path | ranks | dofs | cycles | s per beat | run s | steps | Newton its/step | accelerated steps | "
+        "| path | ranks | dofs | cycles | prefit s | s per beat | run s | steps | Newton its/step | accelerated steps | "
         "back-solves | factorizations | residual s | Jacobian s | factor s | solve s | peak MB (rank max) | "
         "LV SV mL | LV EF | LV peak mmHg | RV SV mL | max rel. metric diff vs first |",
-        "|" + "---|" * 21,
+        "|" + "---|" * 22,
     ]
     for r in runs:
         m = r["metrics_last_cycle"]
         secs = sum(r["seconds_per_cycle"]) / len(r["seconds_per_cycle"])
         lines.append(
-            f"| {r['path']}{' (separate run)' if r.get('separate') else ''} | {r['ranks']} | {r['dofs']} | {r['cycles']} | {secs:.1f} | {r['run_seconds']:.1f} | "
+            f"| {r['path']}{' (separate run)' if r.get('separate') else ''} | {r['ranks']} | {r['dofs']} | {r['cycles']} | "
+            f"{r['prefit_seconds']:.1f} | {secs:.1f} | {r['run_seconds']:.1f} | "
             f"{r['steps_total']} | {r['newton_iterations_per_step']:.2f} | {r['accelerated_steps']} | {r['back_solves']} | "
             f"{r['factorizations']} | {r['t_residual_seconds']:.1f} | {r['t_jacobian_seconds']:.1f} | "
             f"{r['t_factor_seconds']:.1f} | {r['t_solve_seconds']:.1f} | {r['peak_rss_mb_max_rank']:.0f} | "
@@ -213,12 +214,15 @@ def run_paths(args) -> None:
     write_paths({key: {"machine": _common.machine(), "runs": runs}})
 
 
-def write_paths(new_tables: dict, added: dict | None = None) -> None:
-    """Merge tables (and runs measured separately, ``added = {table key: [run, ...]}``) into heartbeat_paths.*"""
+def write_paths(new_tables: dict, added: dict | None = None, notes: dict | None = None) -> None:
+    """Merge tables (and runs measured separately, ``added = {table key: [run, ...]}``, and remarks ``notes =
+    {table key: text}``) into heartbeat_paths.*"""
     out = _common.RESULTS / "heartbeat_paths.json"
     previous = json.loads(out.read_text()) if out.exists() else {}
     tables = dict(previous.get("tables", {}))
     tables.update(new_tables)
+    for k, text in (notes or {}).items():
+        tables[k]["notes"] = text
     for k, rs in (added or {}).items():
         tables[k]["runs"] = [r for r in tables[k]["runs"] if r["path"] not in {a["path"] for a in rs}] + rs
     data = {"benchmark": "heartbeat solver paths", "tables": tables}
@@ -227,6 +231,8 @@ def write_paths(new_tables: dict, added: dict | None = None) -> None:
         rs = t["runs"]
         lines.append(f"machine: {t['machine']}; commit {rs[0].get('commit', '?')}\n")
         lines += paths_table(rs, f"{k}: calibrated healthy BiV, quasi-static, from rest until periodic (default start)")
+        if t.get("notes"):
+            lines.append("\n" + t["notes"])
         lines.append("")
     _common.write("heartbeat_paths", data, "\n".join(lines) + "\n")
 
@@ -253,6 +259,7 @@ def main() -> None:
                     "(the first rank count of --ranks) and write heartbeat_paths.{json,md}")  # fmt: skip
     ap.add_argument("--add-path", action="append", default=[], metavar="KEY:PATH=JSON",
                     help="add a worker's JSON as path PATH to the heartbeat_paths table KEY (e.g. coarse-P2-1rank)")
+    ap.add_argument("--note", action="append", default=[], metavar="KEY=TEXT", help="a remark under table KEY")
     ap.add_argument("--concurrent", action="store_true", help="with --paths: run the paths at the same time")
     ap.add_argument("--include", action="append", default=[], metavar="JSON",
                     help="a worker's JSON measured earlier (with 'method': a periodicity run), listed with these runs")
@@ -261,6 +268,8 @@ def main() -> None:
         return worker(args)
     if args.paths:
         return run_paths(args)
+    if args.note and not args.add_path:
+        return write_paths({}, None, dict(n.split("=", 1) for n in args.note))
     if args.add_path:
         # a path measured by a separate worker run, listed in an existing table: KEY:PATH=JSON
         added = {}
@@ -269,7 +278,7 @@ def main() -> None:
             name, f = rest.split("=", 1)
             added.setdefault(key, []).append({**json.loads(Path(f).read_text()), "path": name, "separate": True,
                                               "commit": _common.commit()})  # fmt: skip
-        return write_paths({}, added)
+        return write_paths({}, added, dict(n.split("=", 1) for n in args.note))
     ranks = [int(r) for r in args.ranks.split(",")]
     earlier = [json.loads(Path(f).read_text()) for f in args.include]
     speed = [r for r in earlier if "method" not in r]
