@@ -250,3 +250,29 @@ def test_periodicity_error_compares_with_the_corrected_start(one_beat):
     now = (r.p["LV"][-1], r.p["RV"][-1])
     expected = hb.circ.periodicity_error(hb.x, x0, hb.t, now, (p0["LV"], p0["RV"]))
     assert r.periodicity_errors[-1] == pytest.approx(expected, rel=1e-12)
+
+
+def test_quadratic_predictor_and_accelerated_solver_reach_the_same_states(tmp_path):
+    """Filling from rest (a smooth load path): the quadratic predictor needs fewer Newton iterations than the
+    linear one, alone and with the Anderson-accelerated solver, for the same states (to solver tolerance).
+
+    The hearts are built one after the other from the mesh cache, so their dof orderings may differ: the
+    displacements are compared as sorted values, with the volumes, pressures and the 0D state."""
+    runs = {}
+    for name, acceleration, predictor in (("old", "none", "linear"), ("quadratic", "none", "quadratic"),
+                                          ("new", "anderson", "quadratic")):  # fmt: skip
+        heart, hb = make_heartbeat(cache=tmp_path)
+        heart.solver.options.acceleration = acceleration
+        hb.predictor = predictor
+        its = sum(hb.step(0.01) for _ in range(12))
+        m = heart.mechanics
+        runs[name] = (its, np.sort(m.u.x.array), m.pressures(), m.cavity_volumes(), hb.x.copy())
+    its_old, u_old, p_old, V_old, x_old = runs["old"]
+    for name in ("quadratic", "new"):
+        _, u, p, V, x = runs[name]
+        assert np.abs(u - u_old).max() <= 1e-6 * np.abs(u_old).max()
+        for c in ("LV", "RV"):
+            assert p[c] == pytest.approx(p_old[c], rel=1e-6, abs=1e-8)
+            assert V[c] == pytest.approx(V_old[c], rel=1e-8)
+        assert np.allclose(x, x_old, rtol=1e-6, atol=1e-9)
+    assert runs["quadratic"][0] < its_old
