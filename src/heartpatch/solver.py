@@ -83,6 +83,10 @@ class NewtonOptions:
     refresh_iterations : int
         With acceleration: a solve that needed more iterations than this refreshes ``K`` for the next one
         (a refresh costs ~20 accelerated iterations: it is not worth taking inside a solve that converges).
+    refresh_cost : float
+        With acceleration, > 0: instead of ``refresh_iterations``, refresh ``K`` after a solve that needed more
+        iterations than the average cost per solve since the last refresh, that refresh counted as
+        ``refresh_cost`` iterations (assembly + factorization over residual + back-solve: ~20 for the P2 hearts).
     stall_ratio : float
         With acceleration: refresh ``K`` inside a solve when ``||R_{k+1}|| / ||R_k||`` exceeds this (or a step
         is rejected, or half of ``max_iterations`` is used).
@@ -108,6 +112,7 @@ class NewtonOptions:
     anderson_depth: int = 5
     refresh_iterations: int = 4
     stall_ratio: float = 0.7
+    refresh_cost: float = 0.0
     anderson_keep: bool = True
     blr_tolerance: float = 0.0
 
@@ -177,6 +182,7 @@ class BorderedNewton:
         self._X_for: tuple = ()
         self._multipliers: tuple = ()
         self._anderson_history: list = []
+        self._renewal = [0, 0]  # solves and their iterations since the last refresh
         self._anderson_for: tuple = ()
         self.trace: list | None = None  # set to [] to record (iteration, fresh, step, |R|, |R_new|, |g|)
         self.stats = SolverStats()
@@ -227,6 +233,7 @@ class BorderedNewton:
         self._have_jacobian = True
         self._X_for = ()  # K^-1 G must be recomputed with the new factorization
         self._solves_since_refresh = 0
+        self._renewal = [0, 0]
         self.stats.jacobian_assemblies += 1
 
     def _configure_factor(self) -> None:
@@ -462,8 +469,17 @@ class BorderedNewton:
                 self.stats.rejected_steps += 1
             rnorm = new_rnorm
         self._solves_since_refresh += 1
-        if accelerate and it > o.refresh_iterations:
-            self._have_jacobian = False  # the tangent has aged: a fresh one for the next solve
+        self._renewal[0] += 1
+        self._renewal[1] += it
+        if accelerate and self._have_jacobian:
+            n, total = self._renewal
+            if o.refresh_cost > 0:
+                # renewal rule: refresh once a solve costs more than the average per solve since the last
+                # refresh, the refresh itself counted as refresh_cost iterations
+                if it > (o.refresh_cost + total) / n:
+                    self._have_jacobian = False
+            elif it > o.refresh_iterations:
+                self._have_jacobian = False  # the tangent has aged: a fresh one for the next solve
         self.stats.solves += 1
         self.stats.iterations += it
         self.stats.iterations_per_solve.append(it)
