@@ -60,7 +60,8 @@ def worker(args) -> None:
     h = cfg.heartbeat
     hb = CoupledHeartbeat(heart.mechanics, heart.solver, heart.alpha, build_activation(cfg, circ.params), circ,
                           TimeStepping(h.dt_active, h.dt_passive, h.dt_min))  # fmt: skip
-    hb.predictor = args.predictor
+    if args.predictor:
+        hb.predictor = args.predictor
     heart.solver.options.blr_tolerance = args.blr
     t_run = time.perf_counter()
     r = hb.run(max_cycles=args.max_cycles, tol=1e-3, prefit=not args.no_prefit, accelerate=not args.no_accelerate)
@@ -94,7 +95,7 @@ def worker(args) -> None:
         "t_factor_solve_seconds": st.t_factor_solve,
         "metrics_last_cycle": cycle_metrics(traces, sl),
         "acceleration": args.acceleration,
-        "predictor": args.predictor,
+        "predictor": hb.predictor,
         "quadrature_degree": cfg.numerics.quadrature_degree,
         "jit": args.jit,
         "blr_tolerance": args.blr,
@@ -251,7 +252,7 @@ def main() -> None:
     ap.add_argument("--skip-speed", action="store_true")
     ap.add_argument("--skip-periodicity", action="store_true")
     ap.add_argument("--acceleration", default="none", help="worker: numerics.acceleration")
-    ap.add_argument("--predictor", default="linear", help="worker: the heartbeat's predictor")
+    ap.add_argument("--predictor", default=None, help="worker: the heartbeat's predictor (default: its default)")
     ap.add_argument("--jit", default="default", choices=["default", "fast"], help="worker: JIT flags of R and K")
     ap.add_argument("--blr", type=float, default=0.0, help="worker: MUMPS BLR dropping tolerance (0: exact LU)")
     ap.add_argument("--quadrature-degree", type=int, default=0, help="worker: numerics.quadrature_degree (0: default)")
