@@ -188,8 +188,10 @@ class CoupledHeartbeat:
         self.at_rest = True  # False once a checkpoint was loaded
         self._previous = None  # (u, p, dt) of the step before the current state, for the predictor
         self._before_previous = None  # (u, p, dt) of the step before that (quadratic predictor)
-        #: "linear" or "quadratic" extrapolation in time of u and the pressures from the last converged steps
-        self.predictor = "linear"
+        #: "quadratic" (default) or "linear" (the earlier default) extrapolation in time of u and the pressures
+        #: from the last converged steps; the converged states agree to the solver tolerance (calibrated coarse
+        #: heart, 3 beats: metrics within 5e-10), the quadratic one needs 17 % fewer Newton iterations
+        self.predictor = "quadratic"
         self.stops: list[float] = []  # times within the cycle (s) that steps must land on (field output)
         self.result = HeartbeatResult()
 
