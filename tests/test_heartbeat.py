@@ -9,7 +9,8 @@ from heartpatch.circulation import V_V_L, V_V_R
 from heartpatch.config import CaseConfig
 from heartpatch.errors import ConfigError, SolverError
 from heartpatch.heart import build_activation, build_circulation, build_heart
-from heartpatch.heartbeat import CoupledHeartbeat, TimeStepping, corrected_fixed_point
+from heartpatch.heartbeat import CoupledHeartbeat, TimeStepping
+from heartpatch.surrogate import corrected_fixed_point
 from heartpatch.mechanics import GeneralizedAlpha
 from heartpatch.run import cycle_metrics, heartbeat_traces
 from heartpatch.units import KPA_TO_MMHG
@@ -149,7 +150,7 @@ def test_time_stepping_validation():
 def test_fit_elastance_recovers_a_known_ventricle():
     """The surrogate fit p = (E_min + (E_max - E_min) y) (V - V_u) recovers its parameters from a synthetic beat."""
     from heartpatch.circulation import y_v
-    from heartpatch.heartbeat import fit_elastance
+    from heartpatch.surrogate import fit_elastance
 
     t = np.linspace(0, 1, 400)
     y = y_v(t, 0.2, 0.53, 1.0)

@@ -16,72 +16,17 @@ state is periodic (SPEC 7) or ``max_cycles``.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 
-import dataclasses
-
 from heartpatch.activation import ActivationTable
 from heartpatch.circulation import IDX, P_VEN_SYS, V_V_L, V_V_R, SysPulModel, integrate, y_v
 from heartpatch.errors import ConfigError, SolverError
-
-
-def fit_elastance(t, p, V, y) -> tuple[float, float, float]:
-    """Fit a time-varying elastance ``p = (E_min + (E_max - E_min) y(t)) (V - V_u)`` to a 3D ventricle's beat.
-
-    Least squares in (E_min, E_max, V_u) [kPa/mm^3, kPa/mm^3, mm^3], started from the linear fit of
-    ``p = E_min V + dE y V + c0 + c1 y``. Used to warm-start the circulation (SPEC 7 periodic state).
-    """
-    from scipy.optimize import least_squares
-
-    t, p, V, y = (np.asarray(a, dtype=float) for a in (t, p, V, y))
-    A = np.column_stack([V, y * V, np.ones_like(V), y])
-    c, *_ = np.linalg.lstsq(A, p, rcond=None)
-    E_min0 = max(c[0], 1e-9)
-    E_max0 = max(c[0] + c[1], 2 * E_min0)
-    V_u0 = -c[2] / E_min0 if abs(c[0]) > 1e-12 else float(V.min()) * 0.5
-    V_u0 = float(np.clip(V_u0, 0.0, V.min()))
-
-    def r(x):
-        E_min, E_max, V_u = x
-        return (E_min + (E_max - E_min) * y) * (V - V_u) - p
-
-    sol = least_squares(r, [E_min0, E_max0, V_u0], bounds=([1e-10, 1e-10, 0.0], [np.inf, np.inf, V.min()]))
-    return tuple(float(v) for v in sol.x)
-
-
-def corrected_fixed_point(S, y_k, z_k, history=(), change=None, tol: float = 1e-9, max_cycles: int = 200):
-    """Fixed point of the defect-corrected surrogate cycle map ``y -> S(y) + d_k + B (y - y_k)``.
-
-    ``d_k = z_k - S(y_k)`` is the defect of the surrogate ``S`` at the last cycle (``z_k = F(y_k)``, the
-    expensive map); ``B`` is the least-squares multi-secant fit, in components scaled by ``|z_k|``, of the
-    defect changes ``(z_j - S(y_j)) - d_k`` over ``y_j - y_k`` for the earlier cycles ``history`` (pairs
-    ``(y_j, z_j)``; none: ``B = 0``). Solved by fixed-point iteration from ``z_k`` until ``change(y_new, y)``
-    (default: max relative change) is below ``tol``, at most ``max_cycles`` surrogate cycles.
-
-    Returns ``(y, surrogate_cycles, last_change)``.
-    """
-    y_k, z_k = np.asarray(y_k, dtype=float), np.asarray(z_k, dtype=float)
-    scale = np.maximum(np.abs(z_k), 1e-3 * np.max(np.abs(z_k)))
-    if change is None:
-        def change(a, b):
-            return float(np.max(np.abs(a - b) / scale))
-    d_k = z_k - S(y_k)
-    B = None
-    if len(history):
-        dY = np.column_stack([(np.asarray(y_j) - y_k) / scale for y_j, _ in history])
-        dD = np.column_stack([(np.asarray(z_j) - S(y_j) - d_k) / scale for y_j, z_j in history])
-        B = dD @ np.linalg.pinv(dY, rcond=1e-10)
-    y, err, n = z_k.copy(), np.inf, 0
-    while err > tol and n < max_cycles:
-        d = d_k if B is None else d_k + scale * (B @ ((y - y_k) / scale))
-        y_new = S(y) + d
-        err = change(y_new, y)
-        y, n = y_new, n + 1
-    return y, n, float(err)
+from heartpatch.surrogate import corrected_fixed_point, fit_elastance
 
 
 @dataclass

@@ -264,13 +264,13 @@ class CardiacMechanics:
             internal = internal + self.extra_residual(u, v, self.dx)
         # G_c = -dV_c/du : the follower-pressure load vector per unit pressure
         self._G_forms = {}
-        self._V_forms = {}
+        self.volume_ufl = {}  # V_c(u) as UFL (the solver differentiates it for the bordered tangent)
         pressure_work = 0
         for c in self.cavities:
             dsc = self.ds(geo.markers[CAVITY_TAGS[c]])
             self._G_forms[c] = ufl.inner(cofN, v) * dsc
             x0 = fem.Constant(mesh, np.asarray(self.x0[c], dtype=dolfinx.default_scalar_type))
-            self._V_forms[c] = -1.0 / 3.0 * ufl.inner(X + u - x0, cofN_np1) * dsc
+            self.volume_ufl[c] = -1.0 / 3.0 * ufl.inner(X + u - x0, cofN_np1) * dsc
             pressure_work = pressure_work + self._pressure_eval(c) * self._G_forms[c]
         self.residual_form = internal + pressure_work
         self.jacobian_form = ufl.derivative(self.residual_form, u, self.du)
@@ -282,7 +282,7 @@ class CardiacMechanics:
         self.R = fem.form(self.residual_form, jit_options=DEFAULT_JIT_OPTIONS)
         self.K = fem.form(self.jacobian_form, jit_options=DEFAULT_JIT_OPTIONS)
         self.G = {c: fem.form(f) for c, f in self._G_forms.items()}
-        self.volume_forms = {c: fem.form(f) for c, f in self._V_forms.items()}
+        self.volume_forms = {c: fem.form(f) for c, f in self.volume_ufl.items()}
         self.bcs = [self._fixed_base()]
 
     def _pressure_eval(self, c: str):

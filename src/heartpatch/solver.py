@@ -165,7 +165,7 @@ class BorderedNewton:
         import ufl
 
         self._D_forms = {
-            c: fem.form(ufl.derivative(mechanics._V_forms[c], mechanics.u, mechanics.v)) for c in mechanics.cavities
+            c: fem.form(ufl.derivative(mechanics.volume_ufl[c], mechanics.u, mechanics.v)) for c in mechanics.cavities
         }
         self.ksp = PETSc.KSP().create(comm)
         self.ksp.setOptionsPrefix("heartpatch_solid_")
