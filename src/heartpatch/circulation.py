@@ -57,30 +57,87 @@ from heartpatch.units import MMHG_TO_KPA
 # --------------------------------------------------------------------------------------------------------------------
 
 STATE_NAMES: tuple[str, ...] = (
-    "V_at_l", "q_mv", "V_v_l", "q_av", "p_ar_sys", "q_arp_sys", "p_ard_sys", "q_ar_sys", "p_ven_sys", "q_ven_sys",
-    "V_at_r", "q_tv", "V_v_r", "q_pv", "p_ar_pul", "q_ar_pul", "p_ven_pul", "q_ven_pul",
-)  # fmt: skip
+    "V_at_l",
+    "q_mv",
+    "V_v_l",
+    "q_av",
+    "p_ar_sys",
+    "q_arp_sys",
+    "p_ard_sys",
+    "q_ar_sys",
+    "p_ven_sys",
+    "q_ven_sys",
+    "V_at_r",
+    "q_tv",
+    "V_v_r",
+    "q_pv",
+    "p_ar_pul",
+    "q_ar_pul",
+    "p_ven_pul",
+    "q_ven_pul",
+)
 """Names of the 18 state entries, in order (see the module docstring)."""
 
 IDX: dict[str, int] = {name: i for i, name in enumerate(STATE_NAMES)}
 N_STATE = len(STATE_NAMES)
 
-(V_AT_L, Q_MV, V_V_L, Q_AV, P_AR_SYS, Q_ARP_SYS, P_ARD_SYS, Q_AR_SYS, P_VEN_SYS, Q_VEN_SYS,
- V_AT_R, Q_TV, V_V_R, Q_PV, P_AR_PUL, Q_AR_PUL, P_VEN_PUL, Q_VEN_PUL) = range(N_STATE)  # fmt: skip
+(
+    V_AT_L,
+    Q_MV,
+    V_V_L,
+    Q_AV,
+    P_AR_SYS,
+    Q_ARP_SYS,
+    P_ARD_SYS,
+    Q_AR_SYS,
+    P_VEN_SYS,
+    Q_VEN_SYS,
+    V_AT_R,
+    Q_TV,
+    V_V_R,
+    Q_PV,
+    P_AR_PUL,
+    Q_AR_PUL,
+    P_VEN_PUL,
+    Q_VEN_PUL,
+) = range(N_STATE)
 
 PRESSURE_NAMES: tuple[str, ...] = (
-    "p_at_l", "p_v_l", "p_ar_sys", "p_ard_sys", "p_ven_sys", "p_at_r", "p_v_r", "p_ar_pul", "p_ven_pul",
-)  # fmt: skip
+    "p_at_l",
+    "p_v_l",
+    "p_ar_sys",
+    "p_ard_sys",
+    "p_ven_sys",
+    "p_at_r",
+    "p_v_r",
+    "p_ar_pul",
+    "p_ven_pul",
+)
 """Compartment pressures reported by :meth:`SysPulModel.pressures` (kPa)."""
 
 VOLUME_NAMES: tuple[str, ...] = (
-    "V_at_l", "V_v_l", "V_ar_sys", "V_ven_sys", "V_at_r", "V_v_r", "V_ar_pul", "V_ven_pul",
-)  # fmt: skip
+    "V_at_l",
+    "V_v_l",
+    "V_ar_sys",
+    "V_ven_sys",
+    "V_at_r",
+    "V_v_r",
+    "V_ar_pul",
+    "V_ven_pul",
+)
 """Compartment volumes reported by :meth:`SysPulModel.volumes` (mm^3, including the unstressed volumes)."""
 
 FLOW_NAMES: tuple[str, ...] = (
-    "q_mv", "q_av", "q_arp_sys", "q_ar_sys", "q_ven_sys", "q_tv", "q_pv", "q_ar_pul", "q_ven_pul",
-)  # fmt: skip
+    "q_mv",
+    "q_av",
+    "q_arp_sys",
+    "q_ar_sys",
+    "q_ven_sys",
+    "q_tv",
+    "q_pv",
+    "q_ar_pul",
+    "q_ven_pul",
+)
 """Flows reported by :meth:`SysPulModel.flows` (mm^3/s, positive in the forward direction)."""
 
 VentricleMode = Literal["elastance", "coupled"]
@@ -161,15 +218,43 @@ class SysPulParameters:
             v = getattr(self, f.name)
             if not isinstance(v, (int, float)) or isinstance(v, bool) or not np.isfinite(v):
                 raise ConfigError(f"circulation parameter '{f.name}' must be a finite number, got {v!r}")
-        positive = ("R_ar_sys", "C_ar_sys", "Z_ar_sys", "R_ven_sys", "C_ven_sys", "R_ar_pul", "C_ar_pul",
-                    "R_ven_pul", "C_ven_pul", "E_at_min_l", "E_at_min_r", "E_v_min_l", "E_v_min_r",
-                    "R_valve_min", "R_valve_max", "t_ed", "T")  # fmt: skip
+        positive = (
+            "R_ar_sys",
+            "C_ar_sys",
+            "Z_ar_sys",
+            "R_ven_sys",
+            "C_ven_sys",
+            "R_ar_pul",
+            "C_ar_pul",
+            "R_ven_pul",
+            "C_ven_pul",
+            "E_at_min_l",
+            "E_at_min_r",
+            "E_v_min_l",
+            "E_v_min_r",
+            "R_valve_min",
+            "R_valve_max",
+            "t_ed",
+            "T",
+        )
         for name in positive:
             if getattr(self, name) <= 0.0:
                 raise ConfigError(f"circulation parameter '{name}' must be > 0, got {getattr(self, name)!r}")
-        for name in ("I_ar_sys", "L_ar_sys", "L_ven_sys", "L_ar_pul", "L_ven_pul",
-                     "V_at_l_u", "V_at_r_u", "V_v_l_u", "V_v_r_u",
-                     "V_ar_sys_u", "V_ar_pul_u", "V_ven_sys_u", "V_ven_pul_u"):  # fmt: skip
+        for name in (
+            "I_ar_sys",
+            "L_ar_sys",
+            "L_ven_sys",
+            "L_ar_pul",
+            "L_ven_pul",
+            "V_at_l_u",
+            "V_at_r_u",
+            "V_v_l_u",
+            "V_v_r_u",
+            "V_ar_sys_u",
+            "V_ar_pul_u",
+            "V_ven_sys_u",
+            "V_ven_pul_u",
+        ):
             if getattr(self, name) < 0.0:
                 raise ConfigError(f"circulation parameter '{name}' must be >= 0, got {getattr(self, name)!r}")
         for ch in ("at_max_l", "at_max_r", "v_max_l", "v_max_r"):
@@ -413,8 +498,26 @@ class SysPulModel:
         """
         P, valve = self.params, self.valve
         R_lo, R_hi = P.R_valve_min, P.R_valve_max
-        (V_at_l, q_mv, V_v_l, q_av, p_ar_sys, q_arp, p_ard, q_ar_sys, p_ven_sys, q_ven_sys,
-         V_at_r, q_tv, V_v_r, q_pv, p_ar_pul, q_ar_pul, p_ven_pul, q_ven_pul) = x.tolist()  # fmt: skip
+        (
+            V_at_l,
+            q_mv,
+            V_v_l,
+            q_av,
+            p_ar_sys,
+            q_arp,
+            p_ard,
+            q_ar_sys,
+            p_ven_sys,
+            q_ven_sys,
+            V_at_r,
+            q_tv,
+            V_v_r,
+            q_pv,
+            p_ar_pul,
+            q_ar_pul,
+            p_ven_pul,
+            q_ven_pul,
+        ) = x.tolist()
         E_at_l, E_at_r, E_v_l, E_v_r = (float(e) for e in self.elastances(t))
 
         # chamber pressures p = E (V - V_u); in coupled mode the ventricular ones are given
@@ -433,26 +536,28 @@ class SysPulModel:
         Q_tv, dQ_tv = valve.flow(p_at_r - p_v_r, R_lo, R_hi)
         Q_pv, dQ_pv = valve.flow(p_v_r - p_ar_pul, R_lo, R_hi)
 
-        f = np.array([
-            q_mv - q_ven_pul,                                   # 0  LA:          dV_at_l/dt = q_ven_pul - q_mv
-            q_mv - Q_mv,                                        # 1  mitral:      q_mv = Q(p_at_l - p_v_l)
-            q_av - q_mv,                                        # 2  LV:          dV_v_l/dt = q_mv - q_av
-            q_av - Q_av,                                        # 3  aortic:      q_av = Q(p_v_l - p_ar_sys)
-            q_arp - q_av,                                       # 4  root node (no volume): q_arp = q_av
-            P.Z_ar_sys * q_arp - (p_ar_sys - p_ard),            # 5  I_ar dq_arp/dt + Z_ar q_arp = p_ar - p_ard
-            q_ar_sys - q_arp,                                   # 6  C_ar dp_ard/dt = q_arp - q_ar
-            P.R_ar_sys * q_ar_sys - (p_ard - p_ven_sys),        # 7  L_ar dq_ar/dt + R_ar q_ar = p_ard - p_ven
-            q_ven_sys - q_ar_sys,                               # 8  C_ven dp_ven/dt = q_ar - q_ven
-            P.R_ven_sys * q_ven_sys - (p_ven_sys - p_at_r),     # 9  L_ven dq_ven/dt + R_ven q_ven = p_ven - p_at_r
-            q_tv - q_ven_sys,                                   # 10 RA:          dV_at_r/dt = q_ven_sys - q_tv
-            q_tv - Q_tv,                                        # 11 tricuspid:   q_tv = Q(p_at_r - p_v_r)
-            q_pv - q_tv,                                        # 12 RV:          dV_v_r/dt = q_tv - q_pv
-            q_pv - Q_pv,                                        # 13 pulmonary:   q_pv = Q(p_v_r - p_ar_pul)
-            q_ar_pul - q_pv,                                    # 14 C_ar,pul dp_ar,pul/dt = q_pv - q_ar,pul
-            P.R_ar_pul * q_ar_pul - (p_ar_pul - p_ven_pul),     # 15 L dq/dt + R_ar,pul q_ar,pul = p_ar,pul - p_ven,pul
-            q_ven_pul - q_ar_pul,                               # 16 C_ven,pul dp_ven,pul/dt = q_ar,pul - q_ven,pul
-            P.R_ven_pul * q_ven_pul - (p_ven_pul - p_at_l),     # 17 L dq/dt + R_ven,pul q_ven,pul = p_ven,pul - p_at_l
-        ])  # fmt: skip
+        f = np.array(
+            [
+                q_mv - q_ven_pul,  # 0  LA:          dV_at_l/dt = q_ven_pul - q_mv
+                q_mv - Q_mv,  # 1  mitral:      q_mv = Q(p_at_l - p_v_l)
+                q_av - q_mv,  # 2  LV:          dV_v_l/dt = q_mv - q_av
+                q_av - Q_av,  # 3  aortic:      q_av = Q(p_v_l - p_ar_sys)
+                q_arp - q_av,  # 4  root node (no volume): q_arp = q_av
+                P.Z_ar_sys * q_arp - (p_ar_sys - p_ard),  # 5  I_ar dq_arp/dt + Z_ar q_arp = p_ar - p_ard
+                q_ar_sys - q_arp,  # 6  C_ar dp_ard/dt = q_arp - q_ar
+                P.R_ar_sys * q_ar_sys - (p_ard - p_ven_sys),  # 7  L_ar dq_ar/dt + R_ar q_ar = p_ard - p_ven
+                q_ven_sys - q_ar_sys,  # 8  C_ven dp_ven/dt = q_ar - q_ven
+                P.R_ven_sys * q_ven_sys - (p_ven_sys - p_at_r),  # 9  L_ven dq_ven/dt + R_ven q_ven = p_ven - p_at_r
+                q_tv - q_ven_sys,  # 10 RA:          dV_at_r/dt = q_ven_sys - q_tv
+                q_tv - Q_tv,  # 11 tricuspid:   q_tv = Q(p_at_r - p_v_r)
+                q_pv - q_tv,  # 12 RV:          dV_v_r/dt = q_tv - q_pv
+                q_pv - Q_pv,  # 13 pulmonary:   q_pv = Q(p_v_r - p_ar_pul)
+                q_ar_pul - q_pv,  # 14 C_ar,pul dp_ar,pul/dt = q_pv - q_ar,pul
+                P.R_ar_pul * q_ar_pul - (p_ar_pul - p_ven_pul),  # 15 L dq/dt + R_ar,pul q_ar,pul = p_ar,pul - p_ven,pul
+                q_ven_pul - q_ar_pul,  # 16 C_ven,pul dp_ven,pul/dt = q_ar,pul - q_ven,pul
+                P.R_ven_pul * q_ven_pul - (p_ven_pul - p_at_l),  # 17 L dq/dt + R_ven,pul q_ven,pul = p_ven,pul - p_at_l
+            ]
+        )
         if not jacobian:
             return f, None, None
 

@@ -332,9 +332,7 @@ class HolzapfelOgden:
         I4f, I4s, I8fs = invariant(C, e_f, e_f), invariant(C, e_s, e_s), invariant(C, e_f, e_s)
 
         def fibre_family(a_i, b_i, I4):
-            return ufl.conditional(
-                ufl.gt(I4, 1.0), a_i / (2.0 * b_i) * (ufl.exp(b_i * (I4 - 1.0) ** 2) - 1.0), 0.0
-            )
+            return ufl.conditional(ufl.gt(I4, 1.0), a_i / (2.0 * b_i) * (ufl.exp(b_i * (I4 - 1.0) ** 2) - 1.0), 0.0)
 
         return (
             self.a / (2.0 * self.b) * (ufl.exp(self.b * (I1_bar - 3.0)) - 1.0)

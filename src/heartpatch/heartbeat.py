@@ -390,9 +390,13 @@ class CoupledHeartbeat:
             fits = {c: fit_elastance(t, r.p[c][i0:], r.V3d[c][i0:], y) for c in ("LV", "RV")}
         params = dataclasses.replace(
             P,
-            E_v_min_l=fits["LV"][0], E_v_max_l=fits["LV"][1], V_v_l_u=fits["LV"][2],
-            E_v_min_r=fits["RV"][0], E_v_max_r=fits["RV"][1], V_v_r_u=fits["RV"][2],
-        )  # fmt: skip
+            E_v_min_l=fits["LV"][0],
+            E_v_max_l=fits["LV"][1],
+            V_v_l_u=fits["LV"][2],
+            E_v_min_r=fits["RV"][0],
+            E_v_max_r=fits["RV"][1],
+            V_v_r_u=fits["RV"][2],
+        )
         model = SysPulModel(params=params, valve=self.circ.valve, ventricles="elastance")
         model.fits = fits
         return model
@@ -445,8 +449,15 @@ class CoupledHeartbeat:
                 points[c][2].extend([y] * len(arr[f"p_{c}"][sl]))
 
         try:
-            add(inflate(self.mech, self.solver, {c: p * MMHG_TO_KPA for c, p in zip(chambers, ed_pressures_mmHg)},
-                        steps=steps), 0.0)  # fmt: skip
+            add(
+                inflate(
+                    self.mech,
+                    self.solver,
+                    {c: p * MMHG_TO_KPA for c, p in zip(chambers, ed_pressures_mmHg)},
+                    steps=steps,
+                ),
+                0.0,
+            )
             end_diastole, V_ed = self._save(), self.mech.cavity_volumes()
 
             def apply(lam):
@@ -475,8 +486,12 @@ class CoupledHeartbeat:
         x[V_V_L], x[V_V_R] = V["LV"], V["RV"]
         self.x = self._conserve_blood_volume(x, y)
         self.first_step = True
-        return {"method": "PV prefit", "elastance_fits": fits, "surrogate_cycles": res.n_cycles,
-                "seconds": time.perf_counter() - t_start}  # fmt: skip
+        return {
+            "method": "PV prefit",
+            "elastance_fits": fits,
+            "surrogate_cycles": res.n_cycles,
+            "seconds": time.perf_counter() - t_start,
+        }
 
     def correct_circulation(
         self, history=(), move_ventricles: bool = True, tol: float = 1e-9, max_cycles: int = 200, dt: float = 1e-3
@@ -513,9 +528,15 @@ class CoupledHeartbeat:
         V = self.mech.cavity_volumes()
         x[V_V_L], x[V_V_R] = V["LV"], V["RV"]
         self.x = self._conserve_blood_volume(x, z_k)
-        return {"method": "defect-corrected surrogate", "elastance_fits": surrogate.fits, "surrogate_cycles": n,
-                "surrogate_error": float(err), "secants": len(history), "ventricles_moved": moved,
-                "dV": [float(y[V_V_L] - z_k[V_V_L]), float(y[V_V_R] - z_k[V_V_R])]}  # fmt: skip
+        return {
+            "method": "defect-corrected surrogate",
+            "elastance_fits": surrogate.fits,
+            "surrogate_cycles": n,
+            "surrogate_error": float(err),
+            "secants": len(history),
+            "ventricles_moved": moved,
+            "dV": [float(y[V_V_L] - z_k[V_V_L]), float(y[V_V_R] - z_k[V_V_R])],
+        }
 
     def move_ventricles(self, volumes: dict[str, float], steps: int = 2) -> bool:
         """Bring the 3D cavities to ``volumes`` (mm^3) at the current time (quasi-static, pressures as multipliers).

@@ -51,8 +51,15 @@ DEFAULT_JIT_OPTIONS: dict | None = None
 #: -O3 for the host CPU and the value-safe parts of -ffast-math (no -ffinite-math-only: a diverged state must
 #: still show as NaN/Inf); reassociation changes the kernels' sums at round-off level only.
 FAST_JIT_OPTIONS = {
-    "cffi_extra_compile_args": ["-O3", "-march=native", "-fno-math-errno", "-fno-trapping-math",
-                                "-fassociative-math", "-fno-signed-zeros", "-freciprocal-math"]  # fmt: skip
+    "cffi_extra_compile_args": [
+        "-O3",
+        "-march=native",
+        "-fno-math-errno",
+        "-fno-trapping-math",
+        "-fassociative-math",
+        "-fno-signed-zeros",
+        "-freciprocal-math",
+    ]
 }
 
 StressFunction = Callable[[ufl.core.expr.Expr], ufl.core.expr.Expr]
@@ -91,9 +98,7 @@ def rim_centroid(geometry, tag: str) -> np.ndarray:
     total = mesh.comm.allreduce(local, op=MPI.SUM)
     count = mesh.comm.allreduce(rim.size, op=MPI.SUM)
     if count == 0:
-        raise MissingTagError(
-            f"{tag}/BASE rim (no vertex is shared by the {tag} and BASE surfaces)", geometry.markers
-        )
+        raise MissingTagError(f"{tag}/BASE rim (no vertex is shared by the {tag} and BASE surfaces)", geometry.markers)
     return np.asarray(total) / count
 
 

@@ -70,8 +70,11 @@ def gather_points_and_cells(
     gid = global_node_numbers(mesh)
     n_own = mesh.geometry.index_map().size_local
     n_cells = mesh.topology.index_map(3).size_local
-    part = (gid[:n_own], np.asarray(mesh.geometry.x[:n_own, :3], dtype=np.float64),
-            gid[mesh.geometry.dofmaps[0][:n_cells]])
+    part = (
+        gid[:n_own],
+        np.asarray(mesh.geometry.x[:n_own, :3], dtype=np.float64),
+        gid[mesh.geometry.dofmaps[0][:n_cells]],
+    )
     if root is None:
         parts = comm.allgather(part)
     else:
@@ -189,9 +192,18 @@ def radius_ratio(points: np.ndarray, cells: np.ndarray) -> np.ndarray:
     a, b, c, d = (points[cells[:, i]] for i in range(4))
     e1, e2, e3 = b - a, c - a, d - a
     vol6 = np.einsum("ij,ij->i", e1, np.cross(e2, e3))
-    area = sum(np.linalg.norm(np.cross(points[cells[:, f[1]]] - points[cells[:, f[0]]],
-                                       points[cells[:, f[2]]] - points[cells[:, f[0]]]), axis=1)
-               for f in TET_FACES) / 2.0  # fmt: skip
+    area = (
+        sum(
+            np.linalg.norm(
+                np.cross(
+                    points[cells[:, f[1]]] - points[cells[:, f[0]]], points[cells[:, f[2]]] - points[cells[:, f[0]]]
+                ),
+                axis=1,
+            )
+            for f in TET_FACES
+        )
+        / 2.0
+    )
     l1, l2, l3 = (np.einsum("ij,ij->i", e, e)[:, None] for e in (e1, e2, e3))
     circ = l1 * np.cross(e2, e3) + l2 * np.cross(e3, e1) + l3 * np.cross(e1, e2)
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -390,7 +402,7 @@ def geodesic_distance(points: np.ndarray, tri: np.ndarray, source: np.ndarray, s
     vt_tris = order // 3
     starts = np.searchsorted(vt_nodes, np.arange(n + 1))
     seed_tri = tri[proj.triangle[0]]
-    seeds = np.unique(np.concatenate([tri[vt_tris[starts[v]:starts[v + 1]]].ravel() for v in seed_tri]))
+    seeds = np.unique(np.concatenate([tri[vt_tris[starts[v] : starts[v + 1]]].ravel() for v in seed_tri]))
     foot = proj.foot[0]
     dist[seeds] = np.linalg.norm(points[seeds] - foot, axis=1)
 
@@ -402,7 +414,7 @@ def geodesic_distance(points: np.ndarray, tri: np.ndarray, source: np.ndarray, s
     heap = []
 
     def update_neighbours(v):
-        for t in vt_tris[starts[v]:starts[v + 1]]:
+        for t in vt_tris[starts[v] : starts[v + 1]]:
             a, b, c = T[t]
             for w in (a, b, c):
                 if w == v or accepted[w]:

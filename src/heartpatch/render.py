@@ -118,8 +118,7 @@ def _region_mesh(plotter, mesh, **kw):
 
     present = sorted(set(np.unique(mesh.cell_data["region"]).tolist()))
     cmap = [REGION_COLOURS[k] for k in range(4)]
-    plotter.add_mesh(mesh, scalars="region", cmap=cmap, clim=(-0.5, 3.5), categories=True,
-                     show_scalar_bar=False, **kw)
+    plotter.add_mesh(mesh, scalars="region", cmap=cmap, clim=(-0.5, 3.5), categories=True, show_scalar_bar=False, **kw)
     labels = [[REGION_NAMES[k].replace("_", " "), REGION_COLOURS[k]] for k in present]
     if labels:
         size = (0.22, 0.05 * len(labels) + 0.04)
@@ -192,20 +191,27 @@ def _draw_patch(grid, tissue: Tissue, target, normal, dist, path: Path) -> Path:
     p.set_background("white")
     surface = grid.extract_surface(algorithm=None)
     layer = grid.extract_cells(np.flatnonzero(grid.cell_data["region"] == PATCH_REGION))
-    for col, (title, view_normal) in enumerate([("seen from the infarct", normal),
-                                                ("side view", np.cross([0.0, 0.0, 1.0], normal))]):
+    for col, (title, view_normal) in enumerate(
+        [("seen from the infarct", normal), ("side view", np.cross([0.0, 0.0, 1.0], normal))]
+    ):
         p.subplot(0, col)
         n = np.asarray(view_normal, float)
         n = n / np.linalg.norm(n) if np.linalg.norm(n) > 1e-9 else normal
         if tissue.patch.kind == "surface":
             p.add_text(f"surface patch ({title}): thickness [mm]", font_size=11, color="black")
             p.add_mesh(surface, color=REGION_COLOURS[0], opacity=0.35)
-            p.add_mesh(layer, scalars="patch_height", cmap="viridis",
-                       scalar_bar_args={"title": "h [mm]", "color": "black"})
+            p.add_mesh(
+                layer, scalars="patch_height", cmap="viridis", scalar_bar_args={"title": "h [mm]", "color": "black"}
+            )
         else:
             p.add_text(f"transmural patch ({title}): patch fraction", font_size=11, color="black")
-            p.add_mesh(surface, scalars="fibrosis", cmap="Blues", clim=(0, 1),
-                       scalar_bar_args={"title": "patch fraction", "color": "black"})
+            p.add_mesh(
+                surface,
+                scalars="fibrosis",
+                cmap="Blues",
+                clim=(0, 1),
+                scalar_bar_args={"title": "patch fraction", "color": "black"},
+            )
         _camera(p, target, n, dist)
     p.screenshot(str(path))
     p.close()
@@ -236,7 +242,7 @@ def _draw_fibers(grid, target, normal, dist, path: Path) -> Path:
             outer = np.zeros(len(pts), bool)
             if ids is not None:
                 outer[ids] = True
-            sel = near & outer & ((np.einsum("ij,j->i", pts - target, normal) > -25.0))
+            sel = near & outer & (np.einsum("ij,j->i", pts - target, normal) > -25.0)
             p.add_mesh(surface, color="#f4f4f4", opacity=1.0)
         else:
             sel = near & (np.abs(grid.point_data["transmural"] - 0.5) < 0.2 if has_t else near)
@@ -246,8 +252,14 @@ def _draw_fibers(grid, target, normal, dist, path: Path) -> Path:
         cloud.point_data["region"] = region_pt[sel]
         stick = pv.Line(pointa=(-0.5, 0, 0), pointb=(0.5, 0, 0))
         glyphs = cloud.glyph(orient="e_f", scale=False, factor=1.2 * edge, geom=stick)
-        p.add_mesh(glyphs, scalars="region", cmap=[REGION_COLOURS[k] for k in range(4)], clim=(-0.5, 3.5),
-                   line_width=3, show_scalar_bar=False)
+        p.add_mesh(
+            glyphs,
+            scalars="region",
+            cmap=[REGION_COLOURS[k] for k in range(4)],
+            clim=(-0.5, 3.5),
+            line_width=3,
+            show_scalar_bar=False,
+        )
         _camera(p, target, normal, dist, zoom=1.3)
     p.screenshot(str(path))
     p.close()

@@ -49,8 +49,10 @@ def corrected_fixed_point(S, y_k, z_k, history=(), change=None, tol: float = 1e-
     y_k, z_k = np.asarray(y_k, dtype=float), np.asarray(z_k, dtype=float)
     scale = np.maximum(np.abs(z_k), 1e-3 * np.max(np.abs(z_k)))
     if change is None:
+
         def change(a, b):
             return float(np.max(np.abs(a - b) / scale))
+
     d_k = z_k - S(y_k)
     B = None
     if len(history):

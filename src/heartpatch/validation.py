@@ -58,8 +58,11 @@ NEEDED_TAGS: dict[str, tuple[str, ...]] = {
     "inflate": ("LV_ENDO", "EPI", "BASE"),
     "infarct": ("LV_ENDO", "EPI", "BASE"),
 }
-NEEDED_BY = {"run": "the coupled BiV heartbeat (heartpatch run)", "inflate": "passive inflation",
-             "infarct": "the [infarct] region"}  # fmt: skip
+NEEDED_BY = {
+    "run": "the coupled BiV heartbeat (heartpatch run)",
+    "inflate": "passive inflation",
+    "infarct": "the [infarct] region",
+}
 
 #: the cycle length T must be in seconds: 0.1 s (600 bpm) to 5 s (12 bpm)
 T_RANGE = (0.1, 5.0)
@@ -105,16 +108,31 @@ class CaseCheck:
         if geo.kind == "file":
             m = self.mesh or {}
             tags = ", ".join(m.get("tags", [])) or "not read"
-            rows.append(("geometry", f"mesh {geo.path}: {m.get('cells', '?')} tetrahedra, {m.get('vertices', '?')} "
-                                     f"vertices; tags {tags}; sha256 {str(self.mesh_hash)[:12]}"))  # fmt: skip
+            rows.append(
+                (
+                    "geometry",
+                    f"mesh {geo.path}: {m.get('cells', '?')} tetrahedra, {m.get('vertices', '?')} "
+                    f"vertices; tags {tags}; sha256 {str(self.mesh_hash)[:12]}",
+                )
+            )
         else:
             over = ", ".join(f"{k} = {v:g} mm" for k, v in geo.parameters.items()) or "defaults"
-            rows.append(("geometry", f"built-in {geo.kind}, {geo.resolution} mesh; parameters: {over}; "
-                                     f"mesh hash {str(self.mesh_hash)[:12]}"))  # fmt: skip
+            rows.append(
+                (
+                    "geometry",
+                    f"built-in {geo.kind}, {geo.resolution} mesh; parameters: {over}; "
+                    f"mesh hash {str(self.mesh_hash)[:12]}",
+                )
+            )
         rows.append(("material", material_summary(c.material)))
         n = c.numerics
-        rows.append(("numerics", f"P{n.degree}, quadrature degree {n.quadrature_degree}, {n.linear_solver}, "
-                                 f"rtol {n.rtol:g}, max {n.max_iterations} Newton iterations"))  # fmt: skip
+        rows.append(
+            (
+                "numerics",
+                f"P{n.degree}, quadrature degree {n.quadrature_degree}, {n.linear_solver}, "
+                f"rtol {n.rtol:g}, max {n.max_iterations} Newton iterations",
+            )
+        )
         if self.purpose == "inflate":
             i = c.inflation
             targets = {k: v for k, v in i.model_dump().items() if k != "steps" and v is not None}
@@ -122,8 +140,13 @@ class CaseCheck:
         P = self.circulation
         if P is not None:
             over = ", ".join(f"{k} = {v:g}" for k, v in c.circulation.parameters.items()) or "none"
-            rows.append(("circulation", f"syspul, {c.circulation.valve} valves; T = {P.T:g} s, t_ed = {P.t_ed:g} s, "
-                                        f"t_es = {P.t_es:g} s; overrides: {over}"))  # fmt: skip
+            rows.append(
+                (
+                    "circulation",
+                    f"syspul, {c.circulation.valve} valves; T = {P.T:g} s, t_ed = {P.t_ed:g} s, "
+                    f"t_es = {P.t_es:g} s; overrides: {over}",
+                )
+            )
         a = self.activation
         if a is not None:
             peaks = ", ".join(f"{k} {float(np.max(v)):g} kPa" for k, v in a.alpha.items())
@@ -131,22 +154,38 @@ class CaseCheck:
         h = c.heartbeat
         if self.purpose == "run":
             times = ", ".join(f"{f:g}" for f in h.output_times)
-            rows.append(("heartbeat", f"{h.mode}; dt {h.dt_active:g} s active / {h.dt_passive:g} s passive "
-                                      f"(cut-back to {h.dt_min:g} s); {h.min_cycles}-{h.max_cycles} cycles, "
-                                      f"periodicity tol {h.periodicity_tol:g}; fields at {times} T"))  # fmt: skip
+            rows.append(
+                (
+                    "heartbeat",
+                    f"{h.mode}; dt {h.dt_active:g} s active / {h.dt_passive:g} s passive "
+                    f"(cut-back to {h.dt_min:g} s); {h.min_cycles}-{h.max_cycles} cycles, "
+                    f"periodicity tol {h.periodicity_tol:g}; fields at {times} T",
+                )
+            )
         inf = c.infarct
         if inf is None:
             rows.append(("infarct", "none (healthy heart)"))
         else:
             centre = "default (lv_free_wall_mid)" if inf.centre is None else f"{list(inf.centre)} mm"
-            rows.append(("infarct", f"{inf.morphology}, core {inf.core_radius:g} mm, border {inf.border_radius:g} mm "
-                                    f"({inf.distance}), kappa {inf.kappa:g}, k_f {inf.k_f:g}, centre {centre}"))  # fmt: skip
+            rows.append(
+                (
+                    "infarct",
+                    f"{inf.morphology}, core {inf.core_radius:g} mm, border {inf.border_radius:g} mm "
+                    f"({inf.distance}), kappa {inf.kappa:g}, k_f {inf.k_f:g}, centre {centre}",
+                )
+            )
         p = c.patch
         if p is not None:
-            shape = (f", {p.thickness:g} mm thick, radius {p.radius:g} mm, {p.layers} layers" if p.kind == "surface"
-                     else "")  # fmt: skip
-            rows.append(("patch", f"{p.kind}: activation {100 * p.activation:g} %, stiffness x{p.stiffness:g}, "
-                                  f"fibers {p.fiber_orientation}{shape}"))  # fmt: skip
+            shape = (
+                f", {p.thickness:g} mm thick, radius {p.radius:g} mm, {p.layers} layers" if p.kind == "surface" else ""
+            )
+            rows.append(
+                (
+                    "patch",
+                    f"{p.kind}: activation {100 * p.activation:g} %, stiffness x{p.stiffness:g}, "
+                    f"fibers {p.fiber_orientation}{shape}",
+                )
+            )
         if self.restart is not None:
             s = self.restart.state
             rows.append(("restart", f"{self.restart.path}: state after {s.get('cycles_done', '?')} cycle(s)"))
@@ -211,8 +250,7 @@ def check_activation(case: CaseConfig, P, ventricles: tuple[str, ...] = ("LV", "
         raise ConfigError(f"activation.table {path}: {exc}") from None
     except (ValueError, IndexError, UnicodeDecodeError) as exc:
         raise ConfigError(
-            f"activation.table {path}: not a table of numbers with the header 't_s, alpha_LV_kPa, alpha_RV_kPa' "
-            f"({exc})"
+            f"activation.table {path}: not a table of numbers with the header 't_s, alpha_LV_kPa, alpha_RV_kPa' ({exc})"
         ) from None
     missing = [c for c in ventricles if c not in table.alpha]
     if missing:
@@ -234,7 +272,7 @@ def check_activation(case: CaseConfig, P, ventricles: tuple[str, ...] = ("LV", "
 def material_summary(m) -> str:
     """One line saying which law a run uses and with what: the multipliers only where they apply."""
     if m.law == "nordsletten2021":
-        return (f"{m.law}; LV x{m.linear_scale:g}, RV x{m.rv_scale:g}, exponential x{m.exponential_scale:g}")
+        return f"{m.law}; LV x{m.linear_scale:g}, RV x{m.rv_scale:g}, exponential x{m.exponential_scale:g}"
     given = ", ".join(f"{k} = {v:g}" for k, v in m.parameters.items()) or "the law's defaults"
     return f"{m.law} (verification law, the same everywhere: no RV or Klotz multipliers); {given}"
 
@@ -258,10 +296,14 @@ def check_material(case: CaseConfig) -> None:
                 "the paper's law takes b1, b2, b_ff, ... directly under [material]"
             )
         return
-    cls = {"guccione": constitutive.Guccione, "holzapfel_ogden": constitutive.HolzapfelOgden,
-           "neo_hookean": constitutive.NeoHookean}[m.law]  # fmt: skip
-    reject_unknown_names("material.parameters", m.parameters, [f.name for f in dataclasses.fields(cls)],
-                   f"parameter of law '{m.law}'")  # fmt: skip
+    cls = {
+        "guccione": constitutive.Guccione,
+        "holzapfel_ogden": constitutive.HolzapfelOgden,
+        "neo_hookean": constitutive.NeoHookean,
+    }[m.law]
+    reject_unknown_names(
+        "material.parameters", m.parameters, [f.name for f in dataclasses.fields(cls)], f"parameter of law '{m.law}'"
+    )
     bad = {k: v for k, v in m.parameters.items() if not (math.isfinite(v) and v >= 0)}
     if bad:
         k = next(iter(bad))

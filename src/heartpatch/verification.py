@@ -103,7 +103,9 @@ def land_beam_mesh(n: int, comm: MPI.Comm = MPI.COMM_WORLD) -> tuple[dolfinx.mes
         raise ConfigError(f"n (elements per mm) must be a positive integer, got {n}")
     L, W = LAND_BEAM_LENGTH, LAND_BEAM_WIDTH
     mesh = dolfinx.mesh.create_box(
-        comm, [np.zeros(3), np.array([L, W, W])], [round(L * n), round(W * n), round(W * n)],
+        comm,
+        [np.zeros(3), np.array([L, W, W])],
+        [round(L * n), round(W * n), round(W * n)],
         dolfinx.mesh.CellType.tetrahedron,
     )
     fdim = mesh.topology.dim - 1
@@ -132,8 +134,15 @@ def _evaluate_at(u: dolfinx.fem.Function, point: np.ndarray) -> np.ndarray:
     return total[:size] / total[size]
 
 
-def _load_continuation(problem, w: dolfinx.fem.Function, load: dolfinx.fem.Constant, target: float,
-                       steps: int, max_halvings: int = 8, label: str = "") -> tuple[int, int]:
+def _load_continuation(
+    problem,
+    w: dolfinx.fem.Function,
+    load: dolfinx.fem.Constant,
+    target: float,
+    steps: int,
+    max_halvings: int = 8,
+    label: str = "",
+) -> tuple[int, int]:
     """Raise ``load`` from 0 to ``target`` in ``steps`` equal increments, each solved by Newton from the last
     converged state.
 
@@ -211,8 +220,9 @@ def solve_land_beam(
     if kappa is None:
         kappa = math.inf if formulation == "mixed" else PENALTY_KAPPA
     if not kappa > 0 or (formulation == "displacement" and not math.isfinite(kappa)):
-        raise ConfigError(f"kappa must be positive{' and finite' if formulation == 'displacement' else ''}, "
-                          f"got {kappa}")
+        raise ConfigError(
+            f"kappa must be positive{' and finite' if formulation == 'displacement' else ''}, got {kappa}"
+        )
     start = time.perf_counter()
     mesh, facet_tags = land_beam_mesh(n, comm)
     qdeg = 2 * degree if quadrature_degree is None else quadrature_degree
@@ -263,25 +273,42 @@ def solve_land_beam(
         bc = dolfinx.fem.dirichletbc(zero, dolfinx.fem.locate_dofs_topological(W, fdim, clamped))
 
     problem = dolfinx.fem.petsc.NonlinearProblem(
-        residual, w, bcs=[bc], petsc_options_prefix=f"land_beam_{next(_counter)}_",
+        residual,
+        w,
+        bcs=[bc],
+        petsc_options_prefix=f"land_beam_{next(_counter)}_",
         petsc_options={
             # full Newton: the first iterate of a penalty solve raises |R| by orders of magnitude (kappa (J - 1)
             # of the linearised rotation) before converging quadratically, so no divergence test / line search
-            "snes_type": "newtonls", "snes_linesearch_type": "none", "snes_divergence_tolerance": 1e20,
-            "snes_rtol": 1e-8, "snes_atol": 1e-10, "snes_stol": 1e-10, "snes_max_it": 25,
-            "ksp_type": "preonly", "pc_type": "lu", "pc_factor_mat_solver_type": "mumps",
+            "snes_type": "newtonls",
+            "snes_linesearch_type": "none",
+            "snes_divergence_tolerance": 1e20,
+            "snes_rtol": 1e-8,
+            "snes_atol": 1e-10,
+            "snes_stol": 1e-10,
+            "snes_max_it": 25,
+            "ksp_type": "preonly",
+            "pc_type": "lu",
+            "pc_factor_mat_solver_type": "mumps",
         },
     )
     label = f"Land beam (n={n}, P{degree}, {formulation}, kappa={kappa:g})"
-    newton_iterations, steps_done = _load_continuation(problem, w, pressure, LAND_BEAM_PRESSURE, load_steps,
-                                                       label=label)
+    newton_iterations, steps_done = _load_continuation(
+        problem, w, pressure, LAND_BEAM_PRESSURE, load_steps, label=label
+    )
 
     u_h = w.sub(0).collapse() if formulation == "mixed" else w
     tip = np.array([LAND_BEAM_TIP], dtype=mesh.geometry.x.dtype)
     tip_z = float(LAND_BEAM_TIP[2] + _evaluate_at(u_h, tip)[2])
     num_dofs = W.dofmap.index_map.size_global * W.dofmap.index_map_bs
     return LandBeamResult(
-        n=n, degree=degree, formulation=formulation, kappa=float(kappa),
-        tip_z=tip_z, num_dofs=num_dofs, newton_iterations=newton_iterations, load_steps=steps_done,
+        n=n,
+        degree=degree,
+        formulation=formulation,
+        kappa=float(kappa),
+        tip_z=tip_z,
+        num_dofs=num_dofs,
+        newton_iterations=newton_iterations,
+        load_steps=steps_done,
         wall_time=time.perf_counter() - start,
     )

@@ -80,8 +80,10 @@ class CycleTargets:
     def at(self, t) -> tuple[dict, dict]:
         """Targets at times ``t`` by periodic linear interpolation."""
         tm = np.mod(np.asarray(t, dtype=float), self.T)
-        return ({c: np.interp(tm, self.t, self.p[c], period=self.T) for c in self.p},
-                {c: np.interp(tm, self.t, self.V[c], period=self.T) for c in self.V})  # fmt: skip
+        return (
+            {c: np.interp(tm, self.t, self.p[c], period=self.T) for c in self.p},
+            {c: np.interp(tm, self.t, self.V[c], period=self.T) for c in self.V},
+        )
 
     def write_csv(self, path: str | Path) -> Path:
         """The targets in the data-file format of :func:`read_cycle_targets` (s, mmHg, mL)."""
@@ -125,8 +127,9 @@ def read_cycle_targets(path: str | Path, T: float) -> CycleTargets:
     needed = {"t": "t", "p_lv": "p_LV", "v_lv": "V_LV"}
     missing = [name for k, name in needed.items() if k not in col]
     if missing:
-        raise ConfigError(f"{path}: missing column(s) {missing}; expected t, p_LV, V_LV, p_RV, V_RV "
-                          f"(s, mmHg, mL), got {rows[0]}")  # fmt: skip
+        raise ConfigError(
+            f"{path}: missing column(s) {missing}; expected t, p_LV, V_LV, p_RV, V_RV (s, mmHg, mL), got {rows[0]}"
+        )
     cav = ["LV"] + (["RV"] if "p_rv" in col and "v_rv" in col else [])
     t = data[:, col["t"]]
     if not np.all(np.isfinite(data)):
@@ -143,8 +146,14 @@ def read_cycle_targets(path: str | Path, T: float) -> CycleTargets:
     return CycleTargets(t[keep].copy(), p, V, T, f"data file {path.name}", int(np.argmax(V["LV"])))
 
 
-def zero_d_cycle_targets(case: CaseConfig, heart, dt: float | None = None, periodicity_tol: float = 1e-4,
-                         max_cycles: int = 200, passive_steps: int = 10) -> CycleTargets:  # fmt: skip
+def zero_d_cycle_targets(
+    case: CaseConfig,
+    heart,
+    dt: float | None = None,
+    periodicity_tol: float = 1e-4,
+    max_cycles: int = 200,
+    passive_steps: int = 10,
+) -> CycleTargets:
     """Default targets: the 0D-only heart (elastance ventricles, SPEC 7) at its periodic state, volume-shifted to the
     3D heart (module docstring).
 
@@ -157,16 +166,21 @@ def zero_d_cycle_targets(case: CaseConfig, heart, dt: float | None = None, perio
     """
     mech = heart.mechanics
     if sorted(mech.cavities) != ["LV", "RV"]:
-        raise ConfigError(f"0D target traces need a biventricular heart (this one has {mech.cavities}); "
-                          "give target traces from a data file instead")  # fmt: skip
+        raise ConfigError(
+            f"0D target traces need a biventricular heart (this one has {mech.cavities}); "
+            "give target traces from a data file instead"
+        )
     dt = float(dt if dt is not None else case.heartbeat.dt_active)
     model = build_circulation(case, ventricles="elastance")
     params = model.params
-    res = integrate(model, model.initial_state(), dt=dt, until_periodic=True, tol=periodicity_tol,
-                    max_cycles=max_cycles)  # fmt: skip
+    res = integrate(
+        model, model.initial_state(), dt=dt, until_periodic=True, tol=periodicity_tol, max_cycles=max_cycles
+    )
     if not res.periodic:
-        raise SolverError(f"the 0D-only heart did not become periodic to {periodicity_tol} in {max_cycles} cycles "
-                          f"(last error {res.periodicity_errors[-1]:.2e})")  # fmt: skip
+        raise SolverError(
+            f"the 0D-only heart did not become periodic to {periodicity_tol} in {max_cycles} cycles "
+            f"(last error {res.periodicity_errors[-1]:.2e})"
+        )
     sl = res.cycle_slice(-1)
     t = res.t[sl] - res.t[sl][0]
     states = res.states[sl].copy()
@@ -185,10 +199,12 @@ def zero_d_cycle_targets(case: CaseConfig, heart, dt: float | None = None, perio
     for c in ("LV", "RV"):
         states[:, idx[c]] += shift[c]
     V = {c: states[:, idx[c]].copy() for c in ("LV", "RV")}
-    source = (f"0D-only heart (syspul, elastance ventricles) periodic to {res.periodicity_errors[-1]:.1e} after "
-              f"{res.n_cycles} cycles, dt = {dt} s; volumes shifted by LV {shift['LV'] * MM3_TO_ML:+.2f} mL, "
-              f"RV {shift['RV'] * MM3_TO_ML:+.2f} mL to the 3D heart's passive volumes at t_ed = "
-              f"{t[k_ed]:.3f} s")
+    source = (
+        f"0D-only heart (syspul, elastance ventricles) periodic to {res.periodicity_errors[-1]:.1e} after "
+        f"{res.n_cycles} cycles, dt = {dt} s; volumes shifted by LV {shift['LV'] * MM3_TO_ML:+.2f} mL, "
+        f"RV {shift['RV'] * MM3_TO_ML:+.2f} mL to the 3D heart's passive volumes at t_ed = "
+        f"{t[k_ed]:.3f} s"
+    )
     return CycleTargets(t, p, V, params.T, source, k_ed, states, shift, model)
 
 
@@ -241,8 +257,9 @@ class ActivationFit:
     seconds: float
 
     def table(self, source: str = "calibrated activation") -> ActivationTable:
-        return ActivationTable(self.t.copy(), {c: np.maximum(a, 0.0) for c, a in self.alpha.items()},
-                               self.targets.T, source)  # fmt: skip
+        return ActivationTable(
+            self.t.copy(), {c: np.maximum(a, 0.0) for c, a in self.alpha.items()}, self.targets.T, source
+        )
 
     def residuals(self) -> dict:
         """Volume mismatch (only where alpha is clamped) per ventricle, absolute and relative to max |V_target|."""
@@ -252,16 +269,22 @@ class ActivationFit:
             out[c] = {
                 "max_volume_mismatch_ml": float(np.max(np.abs(dV)) * MM3_TO_ML),
                 "max_relative_volume_mismatch": float(np.max(np.abs(dV)) / np.max(np.abs(self.targets.V[c]))),
-                "max_relative_pressure_mismatch": float(np.max(np.abs(self.p[c] - self.targets.p[c]))
-                                                        / np.max(np.abs(self.targets.p[c]))),  # fmt: skip
+                "max_relative_pressure_mismatch": float(
+                    np.max(np.abs(self.p[c] - self.targets.p[c])) / np.max(np.abs(self.targets.p[c]))
+                ),
                 "clamped_samples": int(np.sum(self.clamped[c])),
                 "alpha_max_kpa": float(np.max(self.alpha[c])),
             }
         return out
 
 
-def invert_activation(heart, targets: CycleTargets, progress: Callable[[int, int], None] | None = None,
-                      passive_steps: int = 10, max_cuts: int = 6) -> ActivationFit:  # fmt: skip
+def invert_activation(
+    heart,
+    targets: CycleTargets,
+    progress: Callable[[int, int], None] | None = None,
+    passive_steps: int = 10,
+    max_cuts: int = 6,
+) -> ActivationFit:
     """Find alpha_c(t) at every target sample so that the 3D heart has the target pressures and volumes (SPEC 8).
 
     At each sample the target pressures are prescribed and ``alpha_LV``, ``alpha_RV`` are the Lagrange multipliers
@@ -336,8 +359,9 @@ def invert_activation(heart, targets: CycleTargets, progress: Callable[[int, int
             now["V"] = {c: V_a[c] + s * (V_b[c] - V_a[c]) for c in cav}
 
         what = f"activation inverse at t = {targets.t[k]:.4f} s"
-        res = continuation(mech, solver, apply, lambda now=now: solve_at(now["p"], now["V"]), steps=1,
-                           max_cuts=max_cuts, what=what)  # fmt: skip
+        res = continuation(
+            mech, solver, apply, lambda now=now: solve_at(now["p"], now["V"]), steps=1, max_cuts=max_cuts, what=what
+        )
         iterations[k] = sum(res.iterations)
         V_now, p_now = mech.cavity_volumes(), mech.pressures()
         for c in cav:
@@ -350,8 +374,9 @@ def invert_activation(heart, targets: CycleTargets, progress: Callable[[int, int
         p_prev, V_prev = p_k, V_k
         if progress is not None:
             progress(done, n)
-    return ActivationFit(targets, targets.t.copy(), alpha, p_out, V_out, clamp_out, iterations, u0, p0,
-                         time.perf_counter() - t0)  # fmt: skip
+    return ActivationFit(
+        targets, targets.t.copy(), alpha, p_out, V_out, clamp_out, iterations, u0, p0, time.perf_counter() - t0
+    )
 
 
 def trace_errors(t, p: dict, V: dict, targets: CycleTargets) -> dict:
@@ -370,9 +395,15 @@ def trace_errors(t, p: dict, V: dict, targets: CycleTargets) -> dict:
     return out
 
 
-def run_activation_calibration(cfg: CaseConfig, out: str | Path, targets_csv: str | Path | None = None,
-                               dt: float | None = None, check: bool = False, comm=MPI.COMM_WORLD,
-                               command: str = "") -> dict:  # fmt: skip
+def run_activation_calibration(
+    cfg: CaseConfig,
+    out: str | Path,
+    targets_csv: str | Path | None = None,
+    dt: float | None = None,
+    check: bool = False,
+    comm=MPI.COMM_WORLD,
+    command: str = "",
+) -> dict:
     """Invert the activation of ``cfg``'s heart for the targets (a data file, or the default 0D targets).
 
     Writes in ``out``: ``activation.csv`` (the alpha table), ``targets.csv``, ``inverse.csv`` (achieved traces,
@@ -392,8 +423,10 @@ def run_activation_calibration(cfg: CaseConfig, out: str | Path, targets_csv: st
     mech = heart.mechanics
     V_ref = reference_volumes(mech)
     ndofs = mech.V.dofmap.index_map.size_global * mech.V.dofmap.index_map_bs
-    console.print(f"[bold]activation calibration[/]: {cfg.geometry.kind} ({cfg.geometry.resolution}), {ndofs} dofs "
-                  f"(P{mech.degree})")  # fmt: skip
+    console.print(
+        f"[bold]activation calibration[/]: {cfg.geometry.kind} ({cfg.geometry.resolution}), {ndofs} dofs "
+        f"(P{mech.degree})"
+    )
     T = circulation_parameters(cfg).T
     if targets_csv is not None:
         targets = read_cycle_targets(targets_csv, T)
@@ -401,8 +434,9 @@ def run_activation_calibration(cfg: CaseConfig, out: str | Path, targets_csv: st
         with console.status("0D-only heart to periodic state, passive 3D inflation to its pressures at t_ed"):
             targets = zero_d_cycle_targets(cfg, heart, dt=dt)
     console.print(f"targets: {targets.source} ({targets.t.size} samples)")
-    with Progress(TextColumn("[bold blue]inverse"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                  console=console) as prog:  # fmt: skip
+    with Progress(
+        TextColumn("[bold blue]inverse"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), console=console
+    ) as prog:
         task = prog.add_task("inverse", total=targets.t.size)
         fit = invert_activation(heart, targets, progress=lambda d, n: prog.update(task, completed=d))
     table = fit.table(source=f"calibrated ({out.name}): {targets.source}")
@@ -410,9 +444,14 @@ def run_activation_calibration(cfg: CaseConfig, out: str | Path, targets_csv: st
     record = {
         "what": "activation calibration, SPEC 8",
         "command": command,
-        "targets": {"source": targets.source, "samples": int(targets.t.size), "T_s": targets.T,
-                    "volume_shift_ml": None if targets.volume_shift is None else
-                    {c: v * MM3_TO_ML for c, v in targets.volume_shift.items()}},  # fmt: skip
+        "targets": {
+            "source": targets.source,
+            "samples": int(targets.t.size),
+            "T_s": targets.T,
+            "volume_shift_ml": None
+            if targets.volume_shift is None
+            else {c: v * MM3_TO_ML for c, v in targets.volume_shift.items()},
+        },
         "material": {k: getattr(cfg.material, k) for k in ("linear_scale", "rv_scale", "exponential_scale")},
         "reference_volumes_ml": {c: v * MM3_TO_ML for c, v in V_ref.items()},
         "residuals": res,
@@ -436,46 +475,75 @@ def run_activation_calibration(cfg: CaseConfig, out: str | Path, targets_csv: st
     if comm.rank == 0:
         table.write_csv(out / "activation.csv")
         targets.write_csv(out / "targets.csv")
-        lines = ["t_s," + ",".join(f"alpha_{c}_kPa,p_{c}_mmHg,V_{c}_mL,V_{c}_target_mL,clamped_{c}"
-                                   for c in fit.alpha)]  # fmt: skip
+        lines = ["t_s," + ",".join(f"alpha_{c}_kPa,p_{c}_mmHg,V_{c}_mL,V_{c}_target_mL,clamped_{c}" for c in fit.alpha)]
         for i, ti in enumerate(fit.t):
             vals = [f"{ti:.8g}"]
             for c in fit.alpha:
-                vals += [f"{fit.alpha[c][i]:.8g}", f"{fit.p[c][i] * KPA_TO_MMHG:.8g}", f"{fit.V[c][i] * MM3_TO_ML:.8g}",
-                         f"{targets.V[c][i] * MM3_TO_ML:.8g}", str(int(fit.clamped[c][i]))]  # fmt: skip
+                vals += [
+                    f"{fit.alpha[c][i]:.8g}",
+                    f"{fit.p[c][i] * KPA_TO_MMHG:.8g}",
+                    f"{fit.V[c][i] * MM3_TO_ML:.8g}",
+                    f"{targets.V[c][i] * MM3_TO_ML:.8g}",
+                    str(int(fit.clamped[c][i])),
+                ]
             lines.append(",".join(vals))
         atomic_write_text(out / "inverse.csv", "\n".join(lines) + "\n")
         if case_snippet is not None:
-            atomic_write_text(out / "healthy.toml", toml_dumps(case_snippet, header=(
-                "Healthy heart calibrated by `heartpatch calibrate activation` (SPEC 8): run it with\n"
-                "  heartpatch run healthy.toml            (from the unloaded heart; settles on the calibrated cycle)\n"
-                "  heartpatch run healthy.toml --restart initial_state.npz   (starts on the calibrated cycle)")))
+            atomic_write_text(
+                out / "healthy.toml",
+                toml_dumps(
+                    case_snippet,
+                    header=(
+                        "Healthy heart calibrated by `heartpatch calibrate activation` (SPEC 8): run it with\n"
+                        "  heartpatch run healthy.toml            (from the unloaded heart; settles on the calibrated cycle)\n"
+                        "  heartpatch run healthy.toml --restart initial_state.npz   (starts on the calibrated cycle)"
+                    ),
+                ),
+            )
     coupled = None
     if check and case_snippet is not None:
         console.print("check: one coupled cycle from the calibrated state with the table")
-        errors, coupled = check_coupled_reproduction(cfg, out / "activation.csv", out / "initial_state.npz",
-                                                     targets, out / "check", comm)  # fmt: skip
+        errors, coupled = check_coupled_reproduction(
+            cfg, out / "activation.csv", out / "initial_state.npz", targets, out / "check", comm
+        )
         metrics = RunDirectory(out / "check").read_metrics()["metrics"]
-        record["coupled_check"] = {"errors": errors, "norm": "max_t |x - x*| / max_t |x*| per ventricle",
-                                   "metrics": metrics}
+        record["coupled_check"] = {
+            "errors": errors,
+            "norm": "max_t |x - x*| / max_t |x*| per ventricle",
+            "metrics": metrics,
+        }
         console.print(f"coupled reproduction errors: {errors}")
     if comm.rank == 0:
         atomic_write_json(out / "activation.json", record)
         plot_activation_fit(fit, out / "activation.png", coupled)
     for c, r in res.items():
-        console.print(f"{c}: alpha max {r['alpha_max_kpa']:.2f} kPa, clamped at {r['clamped_samples']} samples, "
-                      f"max volume mismatch {r['max_volume_mismatch_ml']:.3f} mL")  # fmt: skip
-    console.print(f"wrote {out}/activation.csv, activation.json, activation.png, targets.csv, inverse.csv"
-                  + (", initial_state.npz, healthy.toml" if case_snippet is not None else ""))  # fmt: skip
+        console.print(
+            f"{c}: alpha max {r['alpha_max_kpa']:.2f} kPa, clamped at {r['clamped_samples']} samples, "
+            f"max volume mismatch {r['max_volume_mismatch_ml']:.3f} mL"
+        )
+    console.print(
+        f"wrote {out}/activation.csv, activation.json, activation.png, targets.csv, inverse.csv"
+        + (", initial_state.npz, healthy.toml" if case_snippet is not None else "")
+    )
     return record
 
 
 PHYSIOLOGICAL_RANGES = {
-    "LV": {"p_peak_mmhg": (90.0, 140.0), "edp_mmhg": (3.0, 15.0), "edv_ml": (100.0, 250.0), "sv_ml": (50.0, 100.0),
-           "ef": (0.25, 0.70)},
-    "RV": {"p_peak_mmhg": (15.0, 35.0), "edp_mmhg": (0.0, 8.0), "edv_ml": (100.0, 250.0), "sv_ml": (50.0, 100.0),
-           "ef": (0.25, 0.70)},
-}  # fmt: skip
+    "LV": {
+        "p_peak_mmhg": (90.0, 140.0),
+        "edp_mmhg": (3.0, 15.0),
+        "edv_ml": (100.0, 250.0),
+        "sv_ml": (50.0, 100.0),
+        "ef": (0.25, 0.70),
+    },
+    "RV": {
+        "p_peak_mmhg": (15.0, 35.0),
+        "edp_mmhg": (0.0, 8.0),
+        "edv_ml": (100.0, 250.0),
+        "sv_ml": (50.0, 100.0),
+        "ef": (0.25, 0.70),
+    },
+}
 """Adult resting ranges a healthy beat of the default (dilated post-MI) heart is checked against (see
 :data:`PHYSIOLOGICAL_RANGES_SOURCE`)."""
 
@@ -503,13 +571,15 @@ def physiology_check(traces: dict, metrics: dict) -> dict:
     return out
 
 
-def check_coupled_reproduction(cfg: CaseConfig, table: Path, checkpoint: Path, targets: CycleTargets, out: Path,
-                               comm=MPI.COMM_WORLD) -> tuple[dict, dict]:  # fmt: skip
+def check_coupled_reproduction(
+    cfg: CaseConfig, table: Path, checkpoint: Path, targets: CycleTargets, out: Path, comm=MPI.COMM_WORLD
+) -> tuple[dict, dict]:
     """One coupled cycle (``run_case``) from ``checkpoint`` with the alpha ``table``; its errors against ``targets``
     (:func:`trace_errors`) and its traces."""
     overrides = {"activation.table": str(table), "heartbeat.max_cycles": 1, "heartbeat.min_cycles": 1}
     run_case(with_overrides(cfg, overrides, "coupled check"), out, comm=comm, restart=checkpoint)
     tr = RunDirectory(out).read_traces()
-    errors = trace_errors(tr["t"], {c: tr[f"p_{c}"] for c in ("LV", "RV")}, {c: tr[f"V_{c}"] for c in ("LV", "RV")},
-                          targets)  # fmt: skip
+    errors = trace_errors(
+        tr["t"], {c: tr[f"p_{c}"] for c in ("LV", "RV")}, {c: tr[f"V_{c}"] for c in ("LV", "RV")}, targets
+    )
     return errors, tr

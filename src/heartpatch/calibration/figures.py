@@ -29,21 +29,27 @@ def plot_passive_fit(fit: PassiveFit, path: Path) -> Path:
     pp = np.linspace(0.0, p_max, 200)
     ax.plot(fit.targets.lv_edpvr(pp), pp, "k--", lw=1.2, label="LV target EDPVR")
     for c, e in fit.targets.ed.items():
-        ax.plot(fit.curve[f"V_{c}"] * MM3_TO_ML, fit.curve[f"p_{c}"] * KPA_TO_MMHG, "o-", ms=3, color=colors[c],
-                label=f"{c} fitted")  # fmt: skip
+        ax.plot(
+            fit.curve[f"V_{c}"] * MM3_TO_ML,
+            fit.curve[f"p_{c}"] * KPA_TO_MMHG,
+            "o-",
+            ms=3,
+            color=colors[c],
+            label=f"{c} fitted",
+        )
         ax.plot([e.edv_ml], [e.edp_mmhg], "*", ms=12, color=colors[c], mec="k", label=f"{c} ED target")
     cp = fit.curve_points
     ax.plot(cp["V_target"] * MM3_TO_ML, cp["p_LV"] * KPA_TO_MMHG, "kx", label="LV fit points")
     prm = fit.parameters
-    ax.set_title(f"Klotz fit: k_LV {prm.linear_scale:.3g}, k_RV {prm.rv_scale:.3g}, k_e {prm.exponential_scale:.3g}",
-                 fontsize=10)  # fmt: skip
+    ax.set_title(
+        f"Klotz fit: k_LV {prm.linear_scale:.3g}, k_RV {prm.rv_scale:.3g}, k_e {prm.exponential_scale:.3g}", fontsize=10
+    )
     ax.set_xlabel("cavity volume [mL]")
     ax.set_ylabel("pressure [mmHg]")
     ax.set_ylim(0, p_max)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    ax.text(0.02, 0.97, f"LV ED {lv.edv_ml:g} mL @ {lv.edp_mmhg:g} mmHg", transform=ax.transAxes, va="top",
-            fontsize=8)  # fmt: skip
+    ax.text(0.02, 0.97, f"LV ED {lv.edv_ml:g} mL @ {lv.edp_mmhg:g} mmHg", transform=ax.transAxes, va="top", fontsize=8)
     fig.tight_layout()
     return save_figure(fig, path, dpi=120)
 

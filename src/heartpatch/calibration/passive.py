@@ -78,8 +78,11 @@ class PassiveTargets:
             return klotz_volume(p_mmhg, lv.edv_ml, lv.edp_mmhg)
 
         V0, V30 = klotz_v0_v30(lv.edv_ml, lv.edp_mmhg)
-        return cls(ed, curve, f"Klotz EDPVR through {lv.edv_ml} mL at {lv.edp_mmhg} mmHg (V0 = {V0:.2f} mL, "
-                              f"V30 = {V30:.2f} mL)")  # fmt: skip
+        return cls(
+            ed,
+            curve,
+            f"Klotz EDPVR through {lv.edv_ml} mL at {lv.edp_mmhg} mmHg (V0 = {V0:.2f} mL, V30 = {V30:.2f} mL)",
+        )
 
     @classmethod
     def from_samples(cls, p_mmhg, V_ml, ed: dict, description: str = "sampled curve") -> PassiveTargets:
@@ -201,8 +204,9 @@ class PassiveFit:
             "lv_curve_max_ml": float(np.max(np.abs(d))),
             "lv_curve_points": [
                 {"p_mmhg": p * KPA_TO_MMHG, "V_model_ml": vm * MM3_TO_ML, "V_target_ml": vt * MM3_TO_ML}
-                for p, vm, vt in zip(self.curve_points["p_LV"], self.curve_points["V_model"],
-                                     self.curve_points["V_target"], strict=True)  # fmt: skip
+                for p, vm, vt in zip(
+                    self.curve_points["p_LV"], self.curve_points["V_model"], self.curve_points["V_target"], strict=True
+                )
             ],
         }
 
@@ -231,16 +235,20 @@ class _EDState:
         bad = {c: float(self.k[c].value) for c in self.cav if self.k[c].value <= 0}
         if bad:
             k_e = float(self.k["exponential"].value)
-            raise SolverError(f"the ED targets need a non-positive linear stiffness {bad} at k_e = {k_e:.4g}: "
-                              "the targets do not fit this heart")
+            raise SolverError(
+                f"the ED targets need a non-positive linear stiffness {bad} at k_e = {k_e:.4g}: "
+                "the targets do not fit this heart"
+            )
 
     def reach(self, p_start: dict) -> None:
         """From a state at the ED volumes with pressures ``p_start``, continue the pressures to EDP (k multipliers)."""
+
         def apply(s):
             self.mech.set_pressures({c: p_start[c] + s * (self.EDP[c] - p_start[c]) for c in self.cav})
 
-        continuation(self.mech, self.solver, apply, self._solve_ed, steps=1,
-                     what="the ED solve for the linear multipliers")  # fmt: skip
+        continuation(
+            self.mech, self.solver, apply, self._solve_ed, steps=1, what="the ED solve for the linear multipliers"
+        )
         self._check_positive()
         self.saved = save_state(self.mech)
 
@@ -256,8 +264,9 @@ class _EDState:
             self.mech.set_pressures(self.EDP)
             self.solver.invalidate_jacobian()
 
-        continuation(self.mech, self.solver, apply, self._solve_ed, steps=n,
-                     what=f"the ED solve at k_e = {math.exp(x_new):.4g}")  # fmt: skip
+        continuation(
+            self.mech, self.solver, apply, self._solve_ed, steps=n, what=f"the ED solve at k_e = {math.exp(x_new):.4g}"
+        )
         self._check_positive()
         self.saved = save_state(self.mech)
 
@@ -280,8 +289,12 @@ class _EDState:
         return {c: np.asarray(v) for c, v in out.items()}
 
 
-def fit_passive(heart: HeartModel, targets: PassiveTargets, options: PassiveFitOptions = PassiveFitOptions(),
-                progress: Callable[[str], None] | None = None) -> PassiveFit:  # fmt: skip
+def fit_passive(
+    heart: HeartModel,
+    targets: PassiveTargets,
+    options: PassiveFitOptions = PassiveFitOptions(),
+    progress: Callable[[str], None] | None = None,
+) -> PassiveFit:
     """Fit ``k_LV``, ``k_RV``, ``k_e`` to the targets by quasi-static inflation (SPEC 8; module docstring).
 
     1. Volume-driven inflation to the ED volumes with the current multipliers, then ``k <- k EDP / p`` and one ED
@@ -315,8 +328,10 @@ def fit_passive(heart: HeartModel, targets: PassiveTargets, options: PassiveFitO
     EDV = {c: targets.ed[c].edv_ml * ML_TO_MM3 for c in cav}
     for c in cav:
         if EDV[c] <= V_ref[c]:
-            raise ConfigError(f"target EDV of the {c} ({targets.ed[c].edv_ml} mL) must exceed its unloaded volume "
-                              f"({V_ref[c] * MM3_TO_ML:.1f} mL)")  # fmt: skip
+            raise ConfigError(
+                f"target EDV of the {c} ({targets.ed[c].edv_ml} mL) must exceed its unloaded volume "
+                f"({V_ref[c] * MM3_TO_ML:.1f} mL)"
+            )
 
     # 1. first ED state: inflate to the ED volumes, rescale the linear multipliers (S_v, S_e are linear in k) ----
     say(f"volume-driven inflation to {', '.join(f'{c} {EDV[c] * MM3_TO_ML:.1f} mL' for c in cav)}")
@@ -344,8 +359,10 @@ def fit_passive(heart: HeartModel, targets: PassiveTargets, options: PassiveFitO
         prm = PassiveParameters.of(heart)
         rms = float(np.sqrt(np.mean(((V_model - V_goal) * MM3_TO_ML) ** 2)))
         history.append({**prm.material_overrides(), "lv_curve_rms_ml": rms})
-        say(f"k_e = {prm.exponential_scale:.4f}  k_LV = {prm.linear_scale:.4f}  k_RV = {prm.rv_scale:.4f}  "
-            f"LV curve RMS {rms:.3f} mL")  # fmt: skip
+        say(
+            f"k_e = {prm.exponential_scale:.4f}  k_LV = {prm.linear_scale:.4f}  k_RV = {prm.rv_scale:.4f}  "
+            f"LV curve RMS {rms:.3f} mL"
+        )
         latest["V_model"] = V_model
         return (V_model - V_goal) / EDV["LV"]
 
@@ -397,9 +414,14 @@ def _console(comm):
     return Console(stderr=True, quiet=comm.rank != 0)
 
 
-def run_passive_calibration(cfg: CaseConfig, targets: PassiveTargets, out: str | Path,
-                            options: PassiveFitOptions = PassiveFitOptions(), comm=MPI.COMM_WORLD,
-                            command: str = "") -> dict:  # fmt: skip
+def run_passive_calibration(
+    cfg: CaseConfig,
+    targets: PassiveTargets,
+    out: str | Path,
+    options: PassiveFitOptions = PassiveFitOptions(),
+    comm=MPI.COMM_WORLD,
+    command: str = "",
+) -> dict:
     """Fit the Klotz multipliers of ``cfg``'s heart; write ``material.toml``, ``passive.json``, ``klotz_fit.csv``
     and ``klotz_fit.png`` in ``out``; return the JSON record."""
     out = Path(out)
@@ -411,9 +433,12 @@ def run_passive_calibration(cfg: CaseConfig, targets: PassiveTargets, out: str |
     mech = heart.mechanics
     targets = dataclasses.replace(targets, ed={c: e for c, e in targets.ed.items() if c in mech.cavities})
     ndofs = mech.V.dofmap.index_map.size_global * mech.V.dofmap.index_map_bs
-    console.print(f"[bold]passive calibration[/]: {cfg.geometry.kind} ({cfg.geometry.resolution}), {ndofs} dofs "
-                  f"(P{mech.degree}); target: {targets.description}")  # fmt: skip
+    console.print(
+        f"[bold]passive calibration[/]: {cfg.geometry.kind} ({cfg.geometry.resolution}), {ndofs} dofs "
+        f"(P{mech.degree}); target: {targets.description}"
+    )
     with console.status("fitting") as status:
+
         def say(msg):
             console.print(f"  {msg}")
             status.update(msg)
@@ -434,24 +459,34 @@ def run_passive_calibration(cfg: CaseConfig, targets: PassiveTargets, out: str |
     }
     if comm.rank == 0:
         out.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(out / "material.toml", toml_dumps(
-            {"material": fit.parameters.material_overrides()},
-            header=f"Klotz calibration (SPEC 8) of the {cfg.geometry.kind} heart ({cfg.geometry.resolution}, "
-                   f"P{cfg.numerics.degree})\n{targets.description}; see passive.json"))  # fmt: skip
+        atomic_write_text(
+            out / "material.toml",
+            toml_dumps(
+                {"material": fit.parameters.material_overrides()},
+                header=f"Klotz calibration (SPEC 8) of the {cfg.geometry.kind} heart ({cfg.geometry.resolution}, "
+                f"P{cfg.numerics.degree})\n{targets.description}; see passive.json",
+            ),
+        )
         atomic_write_json(out / "passive.json", record)
         cols = list(fit.curve)
-        lines = ["fraction," + ",".join(f"{k}_{'mmHg' if k.startswith('p_') else 'mL'}" for k in cols[1:])
-                 + ",V_LV_target_mL"]  # fmt: skip
+        lines = [
+            "fraction,"
+            + ",".join(f"{k}_{'mmHg' if k.startswith('p_') else 'mL'}" for k in cols[1:])
+            + ",V_LV_target_mL"
+        ]
         target_V = fit.targets.lv_edpvr(fit.curve["p_LV"] * KPA_TO_MMHG)
         for i in range(fit.curve["fraction"].size):
             vals = [fit.curve["fraction"][i]] + [
-                fit.curve[k][i] * (KPA_TO_MMHG if k.startswith("p_") else MM3_TO_ML) for k in cols[1:]]
+                fit.curve[k][i] * (KPA_TO_MMHG if k.startswith("p_") else MM3_TO_ML) for k in cols[1:]
+            ]
             lines.append(",".join(f"{v:.8g}" for v in vals + [target_V[i]]))
         atomic_write_text(out / "klotz_fit.csv", "\n".join(lines) + "\n")
         plot_passive_fit(fit, out / "klotz_fit.png")
     prm = fit.parameters
-    console.print(f"linear_scale = {prm.linear_scale:.5g}, rv_scale = {prm.rv_scale:.5g}, exponential_scale = "
-                  f"{prm.exponential_scale:.5g}; LV curve RMS {res['lv_curve_rms_ml']:.2f} mL "
-                  f"(max {res['lv_curve_max_ml']:.2f} mL); {fit.solves} solves, {fit.seconds:.0f} s")  # fmt: skip
+    console.print(
+        f"linear_scale = {prm.linear_scale:.5g}, rv_scale = {prm.rv_scale:.5g}, exponential_scale = "
+        f"{prm.exponential_scale:.5g}; LV curve RMS {res['lv_curve_rms_ml']:.2f} mL "
+        f"(max {res['lv_curve_max_ml']:.2f} mL); {fit.solves} solves, {fit.seconds:.0f} s"
+    )
     console.print(f"wrote {out}/material.toml, passive.json, klotz_fit.csv, klotz_fit.png")
     return record

@@ -39,8 +39,11 @@ class Calibration:
 
     def case_overrides(self) -> dict:
         """Sections to merge into a case: ``[material]``, ``[circulation.parameters]``, ``[activation] table``."""
-        return {"material": dict(self.material), "circulation": {"parameters": dict(self.circulation)},
-                "activation": {"table": str(self.table_path)}}  # fmt: skip
+        return {
+            "material": dict(self.material),
+            "circulation": {"parameters": dict(self.circulation)},
+            "activation": {"table": str(self.table_path)},
+        }
 
 
 def default_calibration_dir() -> Path:
@@ -56,10 +59,12 @@ def load_calibration(directory: str | Path) -> Calibration:
         raise ConfigError(f"no calibration record {rec_path}")
     record = json.loads(rec_path.read_text())
     table_path = d / record.get("activation_table", "activation.csv")
-    table = ActivationTable.read_csv(table_path, T=float(record["T_s"]), source=f"calibration {d.name}: "
-                                     f"{record.get('summary', '')}".strip())  # fmt: skip
-    return Calibration(dict(record["material"]), dict(record.get("circulation_initial_pressures_kpa", {})), table,
-                       record, table_path)  # fmt: skip
+    table = ActivationTable.read_csv(
+        table_path, T=float(record["T_s"]), source=f"calibration {d.name}: {record.get('summary', '')}".strip()
+    )
+    return Calibration(
+        dict(record["material"]), dict(record.get("circulation_initial_pressures_kpa", {})), table, record, table_path
+    )
 
 
 def load_default_calibration() -> tuple[dict, ActivationTable]:
@@ -71,9 +76,14 @@ def load_default_calibration() -> tuple[dict, ActivationTable]:
     return cal.material, cal.activation
 
 
-def store_calibration(passive_dir: str | Path, active_dir: str | Path, dest: str | Path,
-                      commands: list[str] | None = None, physiology: dict | None = None,
-                      coupled_check: dict | None = None) -> Path:  # fmt: skip
+def store_calibration(
+    passive_dir: str | Path,
+    active_dir: str | Path,
+    dest: str | Path,
+    commands: list[str] | None = None,
+    physiology: dict | None = None,
+    coupled_check: dict | None = None,
+) -> Path:
     """Assemble a calibration directory from the outputs of ``calibrate passive`` and ``calibrate activation``:
     ``calibration.json`` (how it was obtained), ``activation.csv``, ``material.toml`` and ``healthy.toml``."""
     passive = json.loads((Path(passive_dir) / "passive.json").read_text())
@@ -91,8 +101,11 @@ def store_calibration(passive_dir: str | Path, active_dir: str | Path, dest: str
         "T_s": active["targets"]["T_s"],
         "commands": commands or [passive.get("command", ""), active.get("command", "")],
         "passive": {k: passive[k] for k in ("targets", "residuals", "converged", "history", "solves", "seconds")},
-        "activation": {k: active[k] for k in ("targets", "residuals", "reference_volumes_ml", "newton_iterations",
-                                              "seconds") if k in active},  # fmt: skip
+        "activation": {
+            k: active[k]
+            for k in ("targets", "residuals", "reference_volumes_ml", "newton_iterations", "seconds")
+            if k in active
+        },
         "coupled_check": coupled_check if coupled_check is not None else active.get("coupled_check"),
         "physiology_check": physiology,
         "mesh_hash": prov["mesh_hash"],
@@ -106,14 +119,20 @@ def store_calibration(passive_dir: str | Path, active_dir: str | Path, dest: str
     atomic_write_json(dest / "calibration.json", record)
     header = "default healthy calibration; see calibration.json"
     atomic_write_text(dest / "material.toml", toml_dumps({"material": passive["material"]}, header=header))
-    atomic_write_text(dest / "healthy.toml", toml_dumps({
-        "name": "healthy",
-        "geometry": {"kind": geo["kind"], "resolution": geo["resolution"]},
-        "numerics": {"degree": prov["config"]["numerics"]["degree"]},
-        "material": passive["material"],
-        "circulation": {"parameters": record["circulation_initial_pressures_kpa"]},
-        "activation": {"table": "activation.csv"},
-    }, header="the stored default healthy heart (SPEC 8); see calibration.json"))  # fmt: skip
+    atomic_write_text(
+        dest / "healthy.toml",
+        toml_dumps(
+            {
+                "name": "healthy",
+                "geometry": {"kind": geo["kind"], "resolution": geo["resolution"]},
+                "numerics": {"degree": prov["config"]["numerics"]["degree"]},
+                "material": passive["material"],
+                "circulation": {"parameters": record["circulation_initial_pressures_kpa"]},
+                "activation": {"table": "activation.csv"},
+            },
+            header="the stored default healthy heart (SPEC 8); see calibration.json",
+        ),
+    )
     return dest
 
 
@@ -163,7 +182,12 @@ def write_initial_state(fit: ActivationFit, heart, path: str | Path) -> Path:
     mech.u.x.array[:] = fit.u0
     mech.u.x.scatter_forward()
     mech.set_pressures(fit.p0)
-    state = {"t": 0.0, "pressures": fit.p0, "x": np.asarray(fit.targets.states[0]), "cycles_done": 0,
-             "first_step": False}  # fmt: skip
+    state = {
+        "t": 0.0,
+        "pressures": fit.p0,
+        "x": np.asarray(fit.targets.states[0]),
+        "cycles_done": 0,
+        "first_step": False,
+    }
     save_checkpoint(path, {"u": mech.u}, state, mech.geometry.mesh.comm)
     return Path(path)

@@ -279,8 +279,12 @@ def mesh_key(config: dict) -> str:
     }
     if mesh_changing["patch"] is not None:
         mesh_changing["infarct"] = inf
-    key = {"geometry": config["geometry"], "degree": config["numerics"]["degree"],
-           "mode": config["heartbeat"]["mode"], **mesh_changing}  # fmt: skip
+    key = {
+        "geometry": config["geometry"],
+        "degree": config["numerics"]["degree"],
+        "mode": config["heartbeat"]["mode"],
+        **mesh_changing,
+    }
     return json.dumps(key, sort_keys=True)
 
 
@@ -320,9 +324,19 @@ class Variant:
     @classmethod
     def from_dict(cls, d: dict) -> Variant:
         paper = None if d.get("paper") is None else PaperValues(**d["paper"])
-        return cls(d["name"], d["label"], tuple(d["groups"]), d.get("reference"), d["data"], d["config"],
-                   VariantTraits(**d["traits"]), d["case_hash"], paper, d.get("start_from"),
-                   d.get("start_hash"))  # fmt: skip
+        return cls(
+            d["name"],
+            d["label"],
+            tuple(d["groups"]),
+            d.get("reference"),
+            d["data"],
+            d["config"],
+            VariantTraits(**d["traits"]),
+            d["case_hash"],
+            paper,
+            d.get("start_from"),
+            d.get("start_hash"),
+        )
 
 
 @dataclass(frozen=True)
@@ -363,10 +377,21 @@ class Study:
     def from_dict(cls, d: dict) -> Study:
         variants = {v["name"]: Variant.from_dict(v) for v in d["variants"]}
         cluster = None if d.get("cluster") is None else ClusterConfig(**d["cluster"])
-        return cls(d["name"], variants, d.get("title", ""), d.get("description", ""), d.get("healthy"),
-                   d.get("groups", {}), tuple(d.get("fiber_stretch", ())), d.get("fiber_stretch_time", 0.2),
-                   d.get("preset"), tuple(d.get("presets", ())), d.get("source", ""), d.get("text", ""),
-                   cluster)  # fmt: skip
+        return cls(
+            d["name"],
+            variants,
+            d.get("title", ""),
+            d.get("description", ""),
+            d.get("healthy"),
+            d.get("groups", {}),
+            tuple(d.get("fiber_stretch", ())),
+            d.get("fiber_stretch_time", 0.2),
+            d.get("preset"),
+            tuple(d.get("presets", ())),
+            d.get("source", ""),
+            d.get("text", ""),
+            cluster,
+        )
 
 
 def _unknown(name: str, known, what: str) -> str:
@@ -386,8 +411,10 @@ def validate_variants(study: Study) -> None:
         except HeartpatchError as exc:
             problems.append(f"variant '{v.name}': " + str(exc).replace("\n", "\n  "))
     if problems:
-        raise ConfigError(f"{len(problems)} of {len(study.variants)} variants of study '{study.name}' are invalid:\n"
-                          + "\n".join(problems))  # fmt: skip
+        raise ConfigError(
+            f"{len(problems)} of {len(study.variants)} variants of study '{study.name}' are invalid:\n"
+            + "\n".join(problems)
+        )
 
 
 def builtin_studies() -> list[str]:
@@ -444,8 +471,9 @@ def _overrides(spec) -> dict:
     return {k: getattr(spec, k) for k in CASE_SECTIONS if getattr(spec, k) is not None}
 
 
-def parse_study(data: dict, source: str = "study", root: Path | None = None, preset: str | None = None,
-                text: str = "") -> Study:  # fmt: skip
+def parse_study(
+    data: dict, source: str = "study", root: Path | None = None, preset: str | None = None, text: str = ""
+) -> Study:
     """Validate a study dict and resolve every variant's case (see the module docstring for the rules)."""
     spec: StudyFile = validate(StudyFile, data, source=source)
     root = Path(root) if root is not None else Path.cwd()
@@ -482,7 +510,9 @@ def parse_study(data: dict, source: str = "study", root: Path | None = None, pre
             s = specs[name]
             own = _overrides(s)
         else:
-            raise ConfigError(_unknown(name, list(specs) + list(generated), f"{source}: '{chain[-1]}' extends unknown variant"))
+            raise ConfigError(
+                _unknown(name, list(specs) + list(generated), f"{source}: '{chain[-1]}' extends unknown variant")
+            )
         parent = overrides_of(s.extends, chain + (name,)) if s.extends else {}
         return deep_merge(parent, own)
 
@@ -565,8 +595,12 @@ def _resolve_starts(variants: dict[str, Variant], starts: dict[str, str | None],
         start = starts.get(name)
         if start is not None:
             s = resolve(start, chain + (name,))
-            v = dataclasses.replace(v, start_from=start, start_hash=s.hash,
-                                    case_hash=hashlib.sha256(f"{v.case_hash}:{s.hash}".encode()).hexdigest()[:16])
+            v = dataclasses.replace(
+                v,
+                start_from=start,
+                start_hash=s.hash,
+                case_hash=hashlib.sha256(f"{v.case_hash}:{s.hash}".encode()).hexdigest()[:16],
+            )
         resolved[name] = v
         return v
 
