@@ -228,7 +228,11 @@ class PatchSpec(Section):
     S_v coefficients b_ab of native myocardium. ``fibers`` (transmural patches only; default
     "circumferential") is "native", "circumferential" (e_c) or "longitudinal" (e_l); a surface patch follows
     the local epicardial fibre direction. ``thickness`` (at the centre) and ``radius`` (along the epicardium)
-    shape a surface patch's lens, ``layers`` its elements through the thickness.
+    shape a surface patch's lens, ``layers`` its elements through the thickness. ``fiber_transfer`` (surface
+    patches only) is how the merged mesh gets its fibres: "quadrature" (default) copies the reference heart's
+    quadrature-point fibres cell by cell, so outside the layer patch and reference heart are the same material
+    (:mod:`heartpatch.tissue.transfer`); "nodal" is the legacy path (P1 node values of the unpatched heart,
+    re-sampled and renormalised at the quadrature points), kept for comparison.
     """
 
     kind: Literal["transmural", "surface"] = "transmural"
@@ -238,6 +242,9 @@ class PatchSpec(Section):
     thickness: float = Field(2.0, gt=0.0, le=20.0, description="mm, surface patch thickness at its centre")
     radius: float = Field(30.0, gt=0.0, le=150.0, description="mm, surface patch radius along the epicardium")
     layers: int = Field(2, ge=1, le=8, description="element layers of a surface patch")
+    fiber_transfer: Literal["quadrature", "nodal"] | None = Field(
+        None, description='surface patch: fibres of the merged mesh, "quadrature" (default) or legacy "nodal"'
+    )
 
     @model_validator(mode="after")
     def _fields_of_kind(self):
@@ -247,12 +254,18 @@ class PatchSpec(Section):
                 "patch.fibers applies to transmural patches only; a surface patch follows the local "
                 "epicardial fibre direction (remove patch.fibers)"
             )
-        if self.kind == "transmural" and given & {"thickness", "radius", "layers"}:
+        surface_only = {"thickness", "radius", "layers", "fiber_transfer"}
+        if self.kind == "transmural" and given & surface_only:
             raise ValueError(
-                f"patch.{sorted(given & {'thickness', 'radius', 'layers'})[0]} applies to surface patches only "
+                f"patch.{sorted(given & surface_only)[0]} applies to surface patches only "
                 "(a transmural patch fills the infarct region)"
             )
         return self
+
+    @property
+    def transfer(self) -> str:
+        """How a surface patch's merged mesh gets its fibres: "quadrature" (default) or "nodal" (legacy)."""
+        return self.fiber_transfer or "quadrature"
 
     @property
     def fiber_orientation(self) -> str:

@@ -42,12 +42,13 @@ from heartpatch.config import (
 from heartpatch.errors import ConfigError
 from heartpatch.geometry import PARAMETER_CLASSES, biv_ellipsoid, load_mesh, lv_ellipsoid
 from heartpatch.mechanics import CardiacMechanics, GeneralizedAlpha
-from heartpatch.microstructure import REGION_RV, FiberAngles, compute_fibers, function_spaces
+from heartpatch.microstructure import REGION_RV, FiberAngles, compute_fibers, function_spaces, laplace_coordinates
 from heartpatch.solver import BorderedNewton, NewtonOptions
 from heartpatch.tissue import (
     add_surface_patch,
     build_tissue,
     default_infarct_centre,
+    surface_patch_fibers,
     surface_patch_microstructure,
     thin_infarct,
 )
@@ -65,14 +66,9 @@ def build_geometry(cfg: GeometryConfig, comm=MPI.COMM_WORLD, cache_dir=None):
     return builder(params, resolution=cfg.resolution, comm=comm, cache_dir=cache_dir)
 
 
-def build_microstructure(geometry, cfg: FiberConfig, quadrature_degree: int = 4):
-    """Rule-based fibers for ``geometry`` (SPEC 2).
-
-    The default space is the quadrature space of the solid's integrals: the paper's ``S_v`` vanishes at
-    ``F = I`` only where ``e_f, e_s, e_n`` are exactly orthonormal (``I_ff = 1``, ``I_fs = 0``), which
-    interpolated P1 fields are not between nodes.
-    """
-    angles = FiberAngles(
+def fiber_angles(cfg: FiberConfig) -> FiberAngles:
+    """The helix and sheet angles of ``[fibers]`` (SPEC 2)."""
+    return FiberAngles(
         alpha_endo_lv=cfg.lv_endo,
         alpha_epi_lv=cfg.lv_epi,
         alpha_endo_rv=cfg.rv_endo,
@@ -82,8 +78,21 @@ def build_microstructure(geometry, cfg: FiberConfig, quadrature_degree: int = 4)
         beta_endo_rv=cfg.sheet_endo,
         beta_epi_rv=cfg.sheet_epi,
     )
-    space = f"Q{quadrature_degree}" if cfg.space == "quadrature" else cfg.space
-    return compute_fibers(geometry, angles=angles, space=space)
+
+
+def fiber_space(cfg: FiberConfig, quadrature_degree: int = 4) -> str:
+    """The microstructure space of ``[fibers]``: "Q<quadrature_degree>" for "quadrature", else as given."""
+    return f"Q{quadrature_degree}" if cfg.space == "quadrature" else cfg.space
+
+
+def build_microstructure(geometry, cfg: FiberConfig, quadrature_degree: int = 4, coords=None):
+    """Rule-based fibers for ``geometry`` (SPEC 2).
+
+    The default space is the quadrature space of the solid's integrals: the paper's ``S_v`` vanishes at
+    ``F = I`` only where ``e_f, e_s, e_n`` are exactly orthonormal (``I_ff = 1``, ``I_fs = 0``), which
+    interpolated P1 fields are not between nodes. ``coords``: the Laplace potentials of ``geometry``, if solved.
+    """
+    return compute_fibers(geometry, angles=fiber_angles(cfg), space=fiber_space(cfg, quadrature_degree), coords=coords)
 
 
 def rv_indicator(geometry, microstructure) -> fem.Function:
@@ -181,6 +190,26 @@ def fibers_in_space(ms, space: str):
     return dataclasses.replace(ms, **vec, **scal, space=space)
 
 
+def surface_patch_fibers_of(case: CaseConfig, heart, merged):
+    """The fibres of ``merged`` = ``heart`` + a surface-patch layer (SPEC 2, 5), by ``case.patch.transfer``.
+
+    "quadrature" (default): the reference heart's fibres (``heart``, exactly as :func:`build_microstructure`
+    computes them for the case without the patch) copied cell by cell to the myocardial cells, the projected
+    epicardial frame at the layer's own points (:func:`heartpatch.tissue.transfer.surface_patch_fibers`); a "P1"
+    fiber space is transferred node by node, which is exact there. "nodal" (legacy): P1 fibres of ``heart``
+    transferred node by node (:func:`heartpatch.tissue.surface_patch_microstructure`) and re-sampled in the
+    fiber space (:func:`fibers_in_space`): between the nodes they differ from the reference heart's.
+    """
+    qdeg = case.numerics.quadrature_degree
+    space = fiber_space(case.fibers, qdeg)
+    if case.patch.transfer == "nodal" or space == "P1":
+        ms_p1 = build_microstructure(heart, case.fibers.model_copy(update={"space": "P1"}), qdeg)
+        return fibers_in_space(surface_patch_microstructure(merged, ms_p1), space)
+    coords = laplace_coordinates(heart)
+    reference = build_microstructure(heart, case.fibers, qdeg, coords=coords)
+    return surface_patch_fibers(merged, reference, coords)
+
+
 def build_anatomy(case: CaseConfig, comm=MPI.COMM_WORLD, cache_dir=None):
     """Geometry, fibers and tissue of a case: acute or thinned morphology, with or without a patch (SPEC 1-5).
 
@@ -192,14 +221,12 @@ def build_anatomy(case: CaseConfig, comm=MPI.COMM_WORLD, cache_dir=None):
     if infarct is not None and infarct.morphology == "thinned":
         geo = thin_infarct(geo, infarct, fraction=infarct.thinning)
     if patch is not None and patch.kind == "surface":
-        ms_p1 = build_microstructure(geo, case.fibers.model_copy(update={"space": "P1"}), qdeg)
         centre = infarct.centre if infarct.centre is not None else default_infarct_centre(geo)
-        geo = add_surface_patch(
+        merged = add_surface_patch(
             geo, centre=centre, thickness=patch.thickness, radius=patch.radius, layers=patch.layers
         )
-        ms = surface_patch_microstructure(geo, ms_p1)
-        space = f"Q{qdeg}" if case.fibers.space == "quadrature" else case.fibers.space
-        ms = fibers_in_space(ms, space)
+        ms = surface_patch_fibers_of(case, geo, merged)
+        geo = merged
     else:
         ms = build_microstructure(geo, case.fibers, qdeg)
     tissue = build_tissue(geo, ms, infarct, patch) if infarct is not None else None

@@ -633,6 +633,7 @@ def compute_fibers(
     apex_radius: float = 5.0,
     linear_solver: str = "mumps",
     cache_dir: str | Path | None = None,
+    coords: LaplaceCoordinates | None = None,
 ) -> Microstructure:
     """Rule-based fibres by the Laplace-Dirichlet rule-based method of Bayer et al. 2012 (SPEC 2).
 
@@ -652,6 +653,9 @@ def compute_fibers(
         key = :func:`cache_key` (mesh hash, angles, space, apex radius, FORMAT_VERSION).  Works for any
         number of ranks, any partition and any cell numbering of the same mesh (values are matched to their
         dof points by position).  An entry that does not fit the mesh is recomputed and overwritten.
+    coords : LaplaceCoordinates, optional
+        The potentials of :func:`laplace_coordinates` of this geometry (with this ``apex_radius``), if already
+        solved (e.g. for the surface patch's epicardial fibres, :mod:`heartpatch.tissue.transfer`).
 
     Returns
     -------
@@ -667,7 +671,10 @@ def compute_fibers(
                 return load_microstructure(geometry, cache)
             except MeshError:
                 pass  # stale entry (a different mesh under the same hash): recompute and overwrite
-    coords = laplace_coordinates(geometry, apex_radius=apex_radius, linear_solver=linear_solver)
+    if coords is None:
+        coords = laplace_coordinates(geometry, apex_radius=apex_radius, linear_solver=linear_solver)
+    elif coords.psi.function_space.mesh is not geometry.mesh:
+        raise MeshError("compute_fibers: the Laplace coordinates belong to another mesh")
 
     fields = ldrb_frames(_sample(coords, V), angles)
     out = {}

@@ -8,6 +8,8 @@ The package's public interface; the parts live in
   LV wall (:class:`WallPoint`) and the distance along the wall;
 * :mod:`~heartpatch.tissue.surgery`: chronic thinning (:func:`thin_infarct`) and the surface patch layer
   (:func:`add_surface_patch`, :func:`surface_patch_microstructure`);
+* :mod:`~heartpatch.tissue.transfer`: the surface-patch heart's fibres cell by cell from its reference heart
+  (:func:`surface_patch_fibers`);
 * :mod:`~heartpatch.tissue.reference_volumes`: exact volumes on the spheroidal LV, for verification.
 
 The ``[infarct]`` / ``[patch]`` schemas are :class:`heartpatch.config.InfarctSpec` / ``PatchSpec``.
@@ -25,6 +27,7 @@ from heartpatch.tissue.surgery import (
     add_surface_patch, build_mesh, cosine_taper, derived_geometry, harmonic_extension, lens_thickness,
     patch_volume, surface_patch_microstructure, thin_infarct,
 )
+from heartpatch.tissue.transfer import cell_points, surface_patch_fibers, transfer_cellwise
 from heartpatch.tissue.wall import (
     MAX_CENTRE_OFFSET, MYOCARDIUM, PATCH, MeshArrays, WallPoint, check_inside_heart, default_infarct_centre,
     gather_mesh, locate_on_lv_wall, myocardial_epicardium, require_facet_tags, wall_distance,
@@ -38,5 +41,5 @@ __all__ = [
     "harmonic_extension", "lens_thickness", "locate_on_lv_wall", "myocardial_epicardium", "patch_replacement",
     "patch_volume", "reference_capsule_volumes", "reference_infarct_volumes", "reference_lens_volume",
     "reference_thinning_volume", "region_volumes", "require_facet_tags", "rotated_frame",
-    "surface_patch_microstructure", "thin_infarct", "tissue_volumes", "wall_distance",
+    "cell_points", "surface_patch_fibers", "surface_patch_microstructure", "thin_infarct", "transfer_cellwise", "tissue_volumes", "wall_distance",
 ]
