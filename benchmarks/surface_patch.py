@@ -9,7 +9,7 @@ legacy "nodal" path and the "quadrature" path (the reference heart's own quadrat
 Hearts: the paper study's variants (src/heartpatch/data/studies/paper.toml) with the quick preset (the calibrated
 coarse P2 heart), or ``--resolution default``. Writes benchmarks/results/surface_patch.{json,md}.
 
-    python benchmarks/surface_patch.py [--resolution coarse] [--lv 12] [--rv 5] [--steps 4]
+    python benchmarks/surface_patch.py [--resolution coarse] [--lv 12] [--rv 5] [--steps 4] [--hearts fibrotic surface]
 """
 
 from __future__ import annotations
@@ -47,6 +47,8 @@ def measure(args) -> dict:
     pressures = {"LV": args.lv * MMHG_TO_KPA, "RV": args.rv * MMHG_TO_KPA}
     rows = []
     for label, variant, patch in HEARTS:
+        if args.hearts and label.split(" (")[0] not in args.hearts:
+            continue
         for path in ("nodal", "quadrature") if patch is not None else (None,):
             data = copy.deepcopy(study.variants[variant].data)
             data["geometry"]["resolution"] = args.resolution
@@ -103,6 +105,8 @@ def main() -> None:
     ap.add_argument("--lv", type=float, default=12.0, help="LV end-diastolic pressure, mmHg")
     ap.add_argument("--rv", type=float, default=5.0, help="RV end-diastolic pressure, mmHg")
     ap.add_argument("--steps", type=int, default=4)
+    ap.add_argument("--hearts", nargs="*", default=None,
+                    help="only these hearts (labels without the bracket: fibrotic, surface, 'stiff layer', ...)")
     ap.add_argument("--name", default=None, help="results file stem (default surface_patch[_<resolution>])")
     args = ap.parse_args()
     t0 = time.perf_counter()
