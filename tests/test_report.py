@@ -176,6 +176,8 @@ infarct.kappa = 5.0
 LV = {"healthy": (180.0, 120.0, 110.0), "fibrotic": (185.0, 133.0, 100.0), "basic": (184.0, 131.0, 101.0),
       "active_50": (183.0, 126.0, 104.0), "surface": (181.0, 131.0, 98.0)}  # fmt: skip
 """Synthetic (EDV mL, ESV mL, peak mmHg) of the LV."""
+SURFACE_PREVIOUS = (181.3, 131.1, 98.5)
+"""The loop of the cycles before the last of 'surface': its uncertainties are 0.3, 0.1, 0.2 mL, 0.5 mmHg."""
 
 
 def _loop(edv, esv, peak, n=200):
@@ -184,20 +186,52 @@ def _loop(edv, esv, peak, n=200):
     return 0.5 * (edv + esv) + 0.5 * (edv - esv) * np.cos(th), 0.5 * peak * (1.0 + np.sin(th))
 
 
-def _write_variant(out, v, lv):
+def _cycles(loops, n=200):
+    """Traces (solver units) of consecutive cycles of length 1 s, one (EDV, ESV, peak) loop each, with valve flows:
+    filling (V rising, low p) through the inflow valve, ejection (V falling, high p) through the outflow valve."""
+    th = np.linspace(0.0, 2.0 * np.pi, n)
+    parts = {k: [] for k in ("t", "p_LV", "V_LV", "q_mv", "q_av")}
+    for k, (edv, esv, peak) in enumerate(loops):
+        V, p = _loop(edv, esv, peak, n)
+        sl = slice(0 if k == 0 else 1, None)  # a cycle's first sample ends the one before
+        rate = 0.5 * (edv - esv) * np.sin(th) * ML_TO_MM3  # -dV/dtheta
+        for key, x in (("t", k + th / (2.0 * np.pi)), ("p_LV", p * MMHG_TO_KPA), ("V_LV", V * ML_TO_MM3),
+                       ("q_mv", np.maximum(-rate, 0.0)), ("q_av", np.maximum(rate, 0.0))):
+            parts[key].append(x[sl])
+    tr = {k: np.concatenate(v) for k, v in parts.items()}
+    tr.update(p_RV=0.3 * tr["p_LV"], V_RV=0.8 * tr["V_LV"], q_tv=tr["q_mv"], q_pv=tr["q_av"])
+    return tr
+
+
+def _lv_metrics(edv, esv, peak):
+    sw = np.pi / 4 * (edv - esv) * peak * 0.133322 * 1e-3  # mL mmHg -> J
+    return {"edv_ml": edv, "esv_ml": esv, "sv_ml": edv - esv, "ef": (edv - esv) / edv, "sw_j": sw, "p_peak_mmhg": peak}
+
+
+U_STORED = {"edv_ml": 0.2, "esv_ml": 0.15, "sv_ml": 0.1, "ef": 5e-4, "sw_j": 2e-3, "p_peak_mmhg": 0.3}
+"""The LV uncertainty written to metrics.json of the synthetic variants that store one (RV: half of it)."""
+
+
+def _write_variant(out, v, lv, uncertainty="stored", previous=None, cycles=3):
+    """A finished variant: its last cycle's metrics (analytic, from ``lv`` = (EDV, ESV, peak)), traces of
+    ``cycles`` cycles (the earlier ones the loop ``previous``, default the same) and the uncertainty:
+    "stored" (:data:`U_STORED` in metrics.json, as runs write it now), "traces" (none stored: a result of an
+    older version, recomputed from traces.csv), or a dict of LV uncertainties to store."""
     rd = variant_run(out, v.name)
     rd.create()
-    edv, esv, peak = lv
-    V, p = _loop(edv, esv, peak)
-    sw = np.pi / 4 * (edv - esv) * peak * 0.133322 * 1e-3  # mL mmHg -> J
-    lvm = {"edv_ml": edv, "esv_ml": esv, "sv_ml": edv - esv, "ef": (edv - esv) / edv, "sw_j": sw, "p_peak_mmhg": peak}
+    lvm = _lv_metrics(*lv)
     rvm = {k: 0.5 * x for k, x in lvm.items()}
-    summary = {"name": v.name, "metrics": {"LV": lvm, "RV": rvm}, "cycles": 3, "periodicity_errors": [0.1, 0.01, 5e-4],
-               "periodic": True, "seconds_per_cycle": [10.0, 9.0, 9.5], "steps_last_cycle": len(V) - 1, "dofs": 2007,
+    n = 200
+    tr = _cycles([previous or lv] * (cycles - 1) + [lv], n)
+    summary = {"name": v.name, "metrics": {"LV": lvm, "RV": rvm}, "cycles": cycles,
+               "periodicity_errors": [0.1, 0.01, 5e-4][-cycles:], "periodic": True,
+               "seconds_per_cycle": [10.0, 9.0, 9.5][-cycles:], "steps_last_cycle": n - 1, "dofs": 2007,
                "provenance": {"heartpatch_version": "0.1.0", "mesh_hash": "abc123", "mpi_size": 1}}  # fmt: skip
+    if uncertainty != "traces":
+        u = U_STORED if uncertainty == "stored" else uncertainty
+        summary["uncertainty"] = {"method": "test", "LV": dict(u), "RV": {k: 0.5 * x for k, x in u.items()}}
     rd.write_metrics(summary)
-    p, V = p * MMHG_TO_KPA, V * ML_TO_MM3  # the run directory holds traces in solver units
-    rd.write_traces({"t": np.linspace(0.0, 1.0, len(V)), "p_LV": p, "V_LV": V, "p_RV": 0.3 * p, "V_RV": 0.8 * V})
+    rd.write_traces(tr)  # the run directory holds traces in solver units
     _write_snapshot(rd.snapshot(2, 0.2), v.traits.patch is not None)
     (rd.path / RECORD).write_text(json.dumps({"name": v.name, "hash": v.hash, "case_hash": v.case_hash,
                                         "wall_seconds": 42.0}))  # fmt: skip
@@ -221,7 +255,10 @@ def results_dir(tmp_path):
     study = parse_study(__import__("tomllib").loads(STUDY), source="synthetic.toml", root=tmp_path, text=STUDY)
     out = tmp_path / "res"
     write_study_json(study, out)
-    lv = {n: _write_variant(out, study.variants[n], LV[n]) for n in LV}
+    # 'surface' is a result of an older version: no stored uncertainty, the previous cycle in traces.csv
+    lv = {n: _write_variant(out, study.variants[n], LV[n]) for n in LV if n != "surface"}
+    lv["surface"] = _write_variant(out, study.variants["surface"], LV["surface"], "traces",
+                                   previous=SURFACE_PREVIOUS)  # fmt: skip
     # a failed variant and a half-written one (no record) that must both be shown as not done
     half = variant_run(out, "half")
     half.path.mkdir()

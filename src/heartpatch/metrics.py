@@ -215,3 +215,87 @@ def last_cycle(t, *traces, T: float):
             raise ConfigError(f"a trace of length {tr.shape[0]} does not match the {t.shape[0]} times")
         out.append(tr[keep])
     return tuple(out)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# numerical uncertainty of the metrics (issue 14): the last-cycle change and its propagation
+# ---------------------------------------------------------------------------------------------------------------
+#: the metrics of a ventricle that carry an uncertainty (reported units)
+REPORTED = ("edv_ml", "esv_ml", "sv_ml", "ef", "sw_j", "p_peak_mmhg")
+
+UNCERTAINTY_METHOD = (
+    "periodicity: |m(last cycle) - m(previous cycle)| per metric; the uncertainties of two values are added "
+    "(worst case of errors with unknown sign)"
+)
+
+
+def cycle_metrics(traces: dict, sl: slice) -> dict:
+    """SPEC 9 metrics per ventricle ("LV", "RV") over the cycle ``sl`` of traces in solver units (keys ``t``,
+    ``p_LV``, ``V_LV``, ``q_mv``, ``q_av``, ``p_RV``, ``V_RV``, ``q_tv``, ``q_pv``), with the valve-event
+    definition of ED and ES, as dicts (:meth:`VentricleMetrics.as_dict`)."""
+    t = np.asarray(traces["t"])[sl]
+    inflow = {"LV": "q_mv", "RV": "q_tv"}
+    outflow = {"LV": "q_av", "RV": "q_pv"}
+    out = {}
+    for c in ("LV", "RV"):
+        m = ventricle_metrics(t, np.asarray(traces[f"p_{c}"])[sl], np.asarray(traces[f"V_{c}"])[sl],
+                              np.asarray(traces[inflow[c]])[sl], np.asarray(traces[outflow[c]])[sl], "valves")  # fmt: skip
+        out[c] = m.as_dict()
+    return out
+
+
+def cycle_change(last: dict, previous: dict | None) -> dict | None:
+    """The periodicity part of the uncertainty: |m(last cycle) - m(previous cycle)| of every reported metric of
+    each ventricle (``{"LV": {metric: u}, "RV": ...}``), or None without a previous cycle.
+
+    A run stops when its periodicity error (SPEC 7, the largest relative change of the 0D state over a cycle)
+    is below the tolerance; the metrics then still move from cycle to cycle. For a geometric approach to the
+    periodic state with ratio r <= 1/2 per cycle, the last cycle's distance to the limit is at most this change,
+    so it is what the stopping rule allows (a lower bound on the numerical error: mesh and time step are apart).
+    """
+    if previous is None:
+        return None
+    return {c: {k: abs(float(last[c][k]) - float(previous[c][k])) for k in REPORTED} for c in last if c in previous}
+
+
+def uncertainty_record(last: dict, previous: dict | None, reason: str = "") -> dict:
+    """The ``uncertainty`` entry of ``metrics.json``: the method, the per-metric values (None if unknown) and why
+    they are unknown."""
+    change = cycle_change(last, previous)
+    rec = {"method": UNCERTAINTY_METHOD, "LV": None, "RV": None}
+    if change is None:
+        rec["unknown"] = reason or "no previous cycle"
+    else:
+        rec.update(change)
+    return rec
+
+
+def add_uncertainties(*us: float | None) -> float | None:
+    """The uncertainty of a sum or difference of values with uncertainties ``us``: their sum, None if one is
+    unknown.
+
+    A sum rather than a quadrature: these are deterministic errors of unknown sign (how far a cycle is from the
+    periodic state, and later the mesh error), not independent random ones, so only the worst case is a bound.
+    """
+    if any(u is None for u in us):
+        return None
+    return float(sum(abs(u) for u in us))
+
+
+def fractional_recovery_uncertainty(x_patch, x_fibrotic, x_healthy, u_patch, u_fibrotic, u_healthy) -> float | None:
+    """First-order uncertainty of FR = (x_p - x_f) / (x_h - x_f) (SPEC 9) from those of its three values.
+
+    With D = x_h - x_f the partial derivatives are dFR/dx_p = 1 / D, dFR/dx_f = (FR - 1) / D and
+    dFR/dx_h = -FR / D, so
+
+        u_FR = (u_p + |FR - 1| u_f + |FR| u_h) / |D|,
+
+    the contributions added as for :func:`add_uncertainties` (worst case, errors of unknown sign). First order:
+    valid while u_f + u_h << |D|; near D = 0 the FR itself is meaningless. None if an uncertainty is unknown.
+    Raises :class:`ConfigError` if the FR is undefined (x_h == x_f).
+    """
+    if any(u is None for u in (u_patch, u_fibrotic, u_healthy)):
+        return None
+    fr = fractional_recovery(x_patch, x_fibrotic, x_healthy)
+    d = abs(float(x_healthy) - float(x_fibrotic))
+    return float((abs(u_patch) + abs(fr - 1.0) * abs(u_fibrotic) + abs(fr) * abs(u_healthy)) / d)

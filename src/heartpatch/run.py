@@ -28,7 +28,7 @@ from mpi4py import MPI
 
 import heartpatch
 from heartpatch.config import CaseConfig
-from heartpatch.errors import SolverError
+from heartpatch.errors import ConfigError, SolverError
 from heartpatch.heart import (
     HeartModel,
     build_activation,
@@ -40,7 +40,8 @@ from heartpatch.heart import (
 from heartpatch.heartbeat import CoupledHeartbeat, TimeStepping
 from heartpatch.inflation import inflate, inflate_to_volume
 from heartpatch.mechanics import GeneralizedAlpha
-from heartpatch.metrics import ventricle_metrics
+from heartpatch.metrics import cycle_metrics as _cycle_metrics
+from heartpatch.metrics import uncertainty_record
 from heartpatch.output import FieldWriter, atomic_write_json, provenance, save_figure, write_snapshot_vtu
 from heartpatch.rundir import RunDirectory
 from heartpatch.units import KPA_TO_MMHG, ML_TO_MM3, MM3_TO_ML, MMHG_TO_KPA
@@ -201,17 +202,20 @@ def heartbeat_traces(hb) -> dict[str, np.ndarray]:
 
 
 def cycle_metrics(traces: dict[str, np.ndarray], sl: slice) -> dict:
-    """SPEC 9 metrics per ventricle over the cycle ``sl`` (valve-event definition of ED and ES)."""
-    t = traces["t"][sl]
-    inflow = {"LV": "q_mv", "RV": "q_tv"}
-    outflow = {"LV": "q_av", "RV": "q_pv"}
-    out = {}
-    for c in ("LV", "RV"):
-        m = ventricle_metrics(
-            t, traces[f"p_{c}"][sl], traces[f"V_{c}"][sl], traces[inflow[c]][sl], traces[outflow[c]][sl], "valves"
-        )
-        out[c] = m.as_dict()
-    return out
+    """SPEC 9 metrics per ventricle over the cycle ``sl`` (valve-event definition of ED and ES);
+    :func:`heartpatch.metrics.cycle_metrics`."""
+    return _cycle_metrics(traces, sl)
+
+
+def previous_cycle_metrics(traces: dict[str, np.ndarray], cycle_start_index: list[int]) -> tuple[dict | None, str]:
+    """The metrics of the cycle before the last one (from its own samples), or (None, why) if there is none or
+    its valve events cannot be found."""
+    if len(cycle_start_index) < 2:
+        return None, f"{len(cycle_start_index)} cycle(s) run: no previous cycle to compare with"
+    try:
+        return cycle_metrics(traces, slice(cycle_start_index[-2], cycle_start_index[-1] + 1)), ""
+    except ConfigError as exc:
+        return None, f"the previous cycle has no metrics: {exc}"
 
 
 def run_case(cfg: CaseConfig, out: str | Path, comm=MPI.COMM_WORLD, restart: str | Path | None = None,
@@ -449,9 +453,13 @@ def collect(run: RunState) -> RunResult:
     traces = heartbeat_traces(run.heartbeat)
     i0 = r.cycle_start_index[-1]
     sl = slice(i0, len(traces["t"]))
+    last = cycle_metrics(traces, sl)
+    previous, why = previous_cycle_metrics(traces, r.cycle_start_index)
     summary = {
         "name": run.cfg.name,
-        "metrics": cycle_metrics(traces, sl),
+        "metrics": last,
+        "metrics_previous_cycle": previous,
+        "uncertainty": uncertainty_record(last, previous, why),
         "cycles": len(r.cycle_start_index),
         "periodicity_errors": r.periodicity_errors,
         "periodic": bool(r.periodicity_errors and r.periodicity_errors[-1] < hbc.periodicity_tol),

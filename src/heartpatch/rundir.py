@@ -25,6 +25,8 @@ from pathlib import Path
 import numpy as np
 
 from heartpatch.checkpoint import read_state, remove_temporaries
+from heartpatch.errors import ConfigError
+from heartpatch.metrics import cycle_metrics, uncertainty_record
 from heartpatch.output import atomic_write_json, atomic_write_text, save_figure
 from heartpatch.units import KPA_TO_MMHG, MM3_TO_ML
 
@@ -215,6 +217,50 @@ class RunDirectory:
         steps = self.read_metrics().get("steps_last_cycle", n_all - 1) if self.has_metrics() else n_all - 1
         n = int(steps) + 1
         return {k: v[-n:] for k, v in tr.items()}
+
+    def previous_cycle_traces(self) -> dict[str, np.ndarray] | None:
+        """The traces of the cycle before the reported one, or None if ``traces.csv`` does not hold it in full.
+
+        The reported cycle is the last ``steps_last_cycle`` + 1 samples; its first sample ends the previous cycle,
+        which spans one period T (the reported cycle's duration) before it. Runs restarted from another run's
+        state keep no traces of the cycles before the restart, so their first cycle has no previous one here.
+        """
+        if not (self.traces.is_file() and self.has_metrics()):
+            return None
+        steps = self.read_metrics().get("steps_last_cycle")
+        tr = self.read_traces()
+        t = tr["t"]
+        if steps is None or int(steps) + 1 >= len(t):
+            return None
+        i0 = len(t) - 1 - int(steps)
+        T = t[-1] - t[i0]
+        tol = 1e-6 * max(T, 1.0)
+        if T <= 0.0 or t[i0] - t[0] < T - tol:
+            return None
+        keep = np.flatnonzero((t >= t[i0] - T - tol) & (np.arange(len(t)) <= i0))
+        return {k: v[keep] for k, v in tr.items()}
+
+    def uncertainty(self) -> dict:
+        """The numerical uncertainty of the reported metrics (:func:`heartpatch.metrics.uncertainty_record`):
+        as stored in ``metrics.json``, else (results written before it was stored) the change of every metric
+        from the previous cycle, recomputed from ``traces.csv``; the ``LV`` / ``RV`` entries are None, with the
+        reason under ``unknown``, when there is no previous cycle to compare with."""
+        summary = self.read_metrics()
+        if "uncertainty" in summary:
+            return summary["uncertainty"]
+        last = summary["metrics"]
+        if (summary.get("cycles") or 0) < 2:
+            return uncertainty_record(last, None, f"{summary.get('cycles')} cycle(s) run: no previous cycle")
+        prev = self.previous_cycle_traces()
+        if prev is None:
+            return uncertainty_record(last, None, "traces.csv does not hold the previous cycle")
+        try:
+            previous = cycle_metrics(prev, slice(None))
+        except (ConfigError, KeyError) as exc:
+            return uncertainty_record(last, None, f"the previous cycle has no metrics: {exc}")
+        rec = uncertainty_record(last, previous)
+        rec["from"] = "traces.csv (metrics.json predates stored uncertainties)"
+        return rec
 
     def write_failure(self, record: dict) -> Path:
         return atomic_write_json(self.failure, record)

@@ -18,9 +18,19 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from heartpatch.errors import ConfigError
-from heartpatch.metrics import fractional_recovery
+from heartpatch.metrics import add_uncertainties, fractional_recovery
 from heartpatch.output import atomic_write_text
 from heartpatch.report.results import VariantResult
+from heartpatch.report.uncertainty import (
+    CHAMBERS,
+    MESH_NOT_ESTIMATED,
+    Comparison,
+    MeshUncertainty,
+    fr_uncertainties,
+    model_uncertainties,
+    uncertainty_status,
+    verdict,
+)
 from heartpatch.study.spec import Study, Variant
 
 METRICS = ("edv_ml", "esv_ml", "sv_ml", "ef", "sw_j", "p_peak_mmhg")
@@ -31,7 +41,7 @@ PUMP_METRICS = ("sv_ml", "sw_j")
 LABELS = {"edv_ml": "EDV", "esv_ml": "ESV", "sv_ml": "SV", "ef": "EF", "sw_j": "SW", "p_peak_mmhg": "peak p"}
 UNITS = {"edv_ml": "mL", "esv_ml": "mL", "sv_ml": "mL", "ef": "", "sw_j": "J", "p_peak_mmhg": "mmHg"}
 _FMT = {"edv_ml": "{:.2f}", "esv_ml": "{:.2f}", "sv_ml": "{:.2f}", "ef": "{:.4f}", "sw_j": "{:.4f}",
-        "p_peak_mmhg": "{:.1f}"}  # fmt: skip
+        "p_peak_mmhg": "{:.1f}", "fr": "{:.3f}"}  # fmt: skip
 
 
 def fmt(metric: str, x: float | None, unit: bool = True) -> str:
@@ -51,16 +61,19 @@ def paper_values(study: Study) -> dict[str, dict[str, float]]:
     return {n: v.paper.metrics() for n, v in study.variants.items() if v.paper is not None}
 
 
-def fractional_recoveries(study: Study, values: dict[str, dict[str, float]]) -> dict[str, dict[str, float | None]]:
-    """FR of SV, SW, EF and peak pressure of each variant with a reference (SPEC 9), None where undefined."""
+def fractional_recoveries(study: Study, values: dict[str, dict[str, float]], metrics=FR_METRICS
+                          ) -> dict[str, dict[str, float | None]]:  # fmt: skip
+    """FR of ``metrics`` (default SV, SW, EF and peak pressure) of each variant with a reference (SPEC 9), None
+    where undefined."""
     out = {}
     h = values.get(study.healthy) if study.healthy else None
     for name, v in study.variants.items():
         x, f = values.get(name), values.get(v.reference) if v.reference else None
         fr = {}
-        for m in FR_METRICS:
+        for m in metrics:
             try:
-                fr[m] = None if x is None or f is None or h is None else fractional_recovery(x[m], f[m], h[m], m)
+                ok = x is not None and f is not None and h is not None and all(m in y for y in (x, f, h))
+                fr[m] = fractional_recovery(x[m], f[m], h[m], m) if ok else None
             except ConfigError:
                 fr[m] = None
         out[name] = fr
@@ -72,31 +85,73 @@ def fractional_recoveries(study: Study, values: dict[str, dict[str, float]]) -> 
 # ==============================================================================================================
 @dataclass(frozen=True)
 class Finding:
-    """One of the paper's findings checked on a set of values: ``holds`` is None if the study cannot check it."""
+    """One of the paper's findings checked on a set of values (with their uncertainties).
+
+    ``verdict``: "holds" (every difference it rests on goes the predicted way by more than its uncertainty),
+    "does not hold" (one goes the other way by more than its uncertainty), "not resolved" (one is within its
+    uncertainty, or its uncertainty is unknown) or "not checked" (the study lacks the comparison).
+    ``margin``: the difference that decides the verdict (:func:`heartpatch.report.uncertainty.verdict`), with its
+    uncertainty; ``signs_agree``: whether every difference has the predicted sign, uncertainties aside.
+    """
 
     key: str
     statement: str
-    holds: bool | None
+    verdict: str
     detail: str
+    margin: dict | None = None
+    signs_agree: bool | None = None
 
     @property
-    def verdict(self) -> str:
-        return {True: "holds", False: "does not hold", None: "not checked"}[self.holds]
+    def holds(self) -> bool | None:
+        """True if it holds, False if it does not, None if not resolved or not checked."""
+        return {"holds": True, "does not hold": False}.get(self.verdict)
+
+    def as_dict(self) -> dict:
+        return {"key": self.key, "statement": self.statement, "verdict": self.verdict, "holds": self.holds,
+                "signs_agree": self.signs_agree, "margin": self.margin, "margin_text": margin_text(self),
+                "detail": self.detail}  # fmt: skip
+
+
+def margin_text(f: Finding) -> str:
+    """The difference a verdict rests on, in numbers: '<comparison>: difference +x unit, uncertainty u unit'."""
+    m = f.margin
+    if m is None:
+        return ""
+    metric = m["metric"]
+    u = m["uncertainty"]
+    us = "uncertainty unknown" if u is None else "exact values" if u == 0 else f"uncertainty {_num(metric, u)}"
+    return f"{m['comparison']}: difference {_num(metric, m['difference'], sign=True)}, {us}"
+
+
+def _num(metric: str, x: float, sign: bool = False) -> str:
+    """A number with the table's digits and unit; in scientific notation where those digits would show 0."""
+    s = fmt(metric, x, False)
+    if x != 0 and float(s) == 0:
+        s = f"{x:.2e}"
+    if sign and not s.startswith("-"):
+        s = "+" + s
+    return f"{s} {UNITS.get(metric, '')}".rstrip()
 
 
 @dataclass
 class _Data:
-    """The study seen by a finding: who is who (traits, references) and the values that exist."""
+    """The study seen by a finding: who is who (traits, references), the values and their uncertainties."""
 
     study: Study
     values: dict[str, dict[str, float]]
+    unc: dict[str, dict[str, float | None]] | None = None
     fr: dict[str, dict[str, float | None]] = field(default_factory=dict)
+    fr_u: dict[str, dict[str, float | None]] = field(default_factory=dict)
 
     def have(self, pred: Callable[[Variant], bool]) -> list[Variant]:
         return [v for n, v in self.study.variants.items() if n in self.values and pred(v)]
 
     def x(self, v: Variant, m: str) -> float:
         return self.values[v.name][m]
+
+    def u(self, v: Variant, m: str) -> float | None:
+        """The uncertainty of a value: 0 for exact values (no uncertainties given), None if unknown."""
+        return 0.0 if self.unc is None else self.unc.get(v.name, {}).get(m)
 
     def healthy(self) -> Variant | None:
         h = self.study.healthy
@@ -113,19 +168,37 @@ class _Data:
         return found[0] if found else None
 
 
+def _pm(metric: str, x: float, u: float | None, unit: bool = True) -> str:
+    """A value with its uncertainty: '60.00 ± 0.12 mL'; exact values without, unknown ones as '± ?'."""
+    s = fmt(metric, x, False)
+    if u is None:
+        s += " ± ?"
+    elif u > 0:
+        s += f" ± {u:.2g}"
+    return f"{s} {UNITS.get(metric, '')}".rstrip() if unit else s
+
+
+def _note(c: Comparison) -> str:
+    return {"supports": "", "contradicts": "", "unresolved": " (within uncertainty)" if c.u is not None
+            else " (uncertainty unknown)"}[c.state]  # fmt: skip
+
+
 def _compare(d: _Data, pairs: list[tuple[Variant, Variant]], metrics=PUMP_METRICS, greater: bool = True
-             ) -> tuple[bool, list[str]]:  # fmt: skip
-    """Each pair (a, b) must have X_a > X_b (``greater``; else X_a < X_b) for every metric; the lines of numbers."""
-    ok, lines = True, []
+             ) -> tuple[list[Comparison], list[str]]:  # fmt: skip
+    """Each pair (a, b) should have X_a > X_b (``greater``; else X_a < X_b) for every metric: the comparisons and
+    the lines of numbers."""
+    comps, lines = [], []
     for a, b in pairs:
         parts = []
         for m in metrics:
-            good = d.x(a, m) > d.x(b, m) if greater else d.x(a, m) < d.x(b, m)
-            ok &= good
+            c = Comparison(f"{a.label} vs {b.label} {LABELS[m]}", m, d.x(a, m), d.x(b, m), d.u(a, m), d.u(b, m),
+                           ">" if greater else "<")  # fmt: skip
+            comps.append(c)
+            good = c.diff > 0
             sign = (">" if good else "<=") if greater else ("<" if good else ">=")
-            parts.append(f"{LABELS[m]} {fmt(m, d.x(a, m), False)} {sign} {fmt(m, d.x(b, m))}")
+            parts.append(f"{LABELS[m]} {_pm(m, c.a, c.u_a, False)} {sign} {_pm(m, c.b, c.u_b)}{_note(c)}")
         lines.append(f"{a.label} vs {b.label}: " + ", ".join(parts))
-    return ok, lines
+    return comps, lines
 
 
 def _series(vs: list[Variant], key: Callable[[Variant], tuple]) -> dict[tuple, list[Variant]]:
@@ -148,8 +221,8 @@ def _fibrotic_pumps_less(d: _Data):
     fib = d.have(lambda v: v.traits.morphology is not None and v.traits.patch is None)
     if h is None or not fib:
         return None, "needs a healthy and a fibrotic variant"
-    ok, lines = _compare(d, [(h, f) for f in fib])
-    return ok, "; ".join(lines)
+    comps, lines = _compare(d, [(h, f) for f in fib])
+    return comps, "; ".join(lines)
 
 
 def _monotone_in_activation(d: _Data):
@@ -158,17 +231,21 @@ def _monotone_in_activation(d: _Data):
               if len({v.traits.activation for v in s}) >= 2}  # fmt: skip
     if not series:
         return None, "needs transmural patches differing only in activation"
-    ok, lines = True, []
-    for (morph, fibers, stiff), s in series.items():
+    comps, lines = [], []
+    for (_morph, fibers, stiff), s in series.items():
         parts = []
         for m in PUMP_METRICS:
-            xs = [d.x(v, m) for v in s]
-            inc = all(b > a for a, b in zip(xs, xs[1:], strict=False))
-            ok &= inc
-            parts.append(f"{LABELS[m]} " + " < ".join(fmt(m, x, False) for x in xs) + ("" if inc else " (not monotonic)"))
+            cs = [Comparison(f"{fibers}, stiffness x{stiff:g}, {LABELS[m]} at {_pct(b.traits.activation)} vs "
+                             f"{_pct(a.traits.activation)}", m, d.x(b, m), d.x(a, m), d.u(b, m), d.u(a, m))
+                  for a, b in zip(s, s[1:], strict=False)]  # fmt: skip
+            comps += cs
+            inc = all(c.diff > 0 for c in cs)
+            notes = "".join(dict.fromkeys(_note(c) for c in cs))
+            parts.append(f"{LABELS[m]} " + " < ".join(_pm(m, d.x(v, m), d.u(v, m), False) for v in s)
+                         + ("" if inc else " (not monotonic)") + notes)  # fmt: skip
         acts = ", ".join(_pct(v.traits.activation) for v in s)
         lines.append(f"{fibers}, stiffness x{stiff:g} ({acts}): " + "; ".join(parts))
-    return ok, "; ".join(lines)
+    return comps, "; ".join(lines)
 
 
 _FIBER_RANK = ("native", "circumferential", "longitudinal")
@@ -183,28 +260,32 @@ def _fiber_order(d: _Data):
         pairs += list(zip(present, present[1:], strict=False))
     if not pairs:
         return None, "needs transmural patches differing only in fiber orientation"
-    ok, lines = _compare(d, pairs)
-    return ok, "; ".join(lines)
+    comps, lines = _compare(d, pairs)
+    return comps, "; ".join(lines)
 
 
 def _alignment_benefit_grows(d: _Data):
     groups = _series(_transmural(d), lambda v: (v.traits.morphology, v.traits.stiffness))
-    ok, lines, checked = True, [], False
+    comps, lines = [], []
     for g in groups.values():
         by = {(v.traits.activation, v.traits.fibers): v for v in g}
         acts = sorted({a for a, f in by if f == "native" and (a, "circumferential") in by})
         if len(acts) < 2:
             continue
-        checked = True
         for m in PUMP_METRICS:
             gain = [d.x(by[a, "native"], m) - d.x(by[a, "circumferential"], m) for a in acts]
-            inc = all(b > a for a, b in zip(gain, gain[1:], strict=False))
-            ok &= inc
+            u = [add_uncertainties(d.u(by[a, "native"], m), d.u(by[a, "circumferential"], m)) for a in acts]
+            cs = [Comparison(f"native - circumferential {LABELS[m]} at {_pct(acts[i + 1])} vs {_pct(acts[i])}", m,
+                             gain[i + 1], gain[i], u[i + 1], u[i]) for i in range(len(acts) - 1)]  # fmt: skip
+            comps += cs
+            inc = all(c.diff > 0 for c in cs)
+            notes = "".join(dict.fromkeys(_note(c) for c in cs))
             lines.append(f"native - circumferential {LABELS[m]} at " + ", ".join(
-                f"{_pct(a)}: {fmt(m, x)}" for a, x in zip(acts, gain, strict=True)) + ("" if inc else " (not growing)"))
-    if not checked:
+                f"{_pct(a)}: {_pm(m, x, ux)}" for a, x, ux in zip(acts, gain, u, strict=True))
+                + ("" if inc else " (not growing)") + notes)  # fmt: skip
+    if not comps:
         return None, "needs native and circumferential patches at two or more activations"
-    return ok, "; ".join(lines)
+    return comps, "; ".join(lines)
 
 
 def _softer_helps_stiffer_hurts(d: _Data):
@@ -218,13 +299,15 @@ def _softer_helps_stiffer_hurts(d: _Data):
         pairs += [(native[0], s) for s in g if s.traits.stiffness > 1.0]
     if not pairs:
         return None, "needs transmural patches differing only in stiffness"
-    ok, lines = _compare(d, pairs)
+    comps, lines = _compare(d, pairs)
     soft = [(a, b) for a, b in pairs if a.traits.stiffness < 1.0]
     for a, b in soft:  # how much the softer patch helps, in fractional recovery of SV
         fa, fb = d.fr.get(a.name, {}).get("sv_ml"), d.fr.get(b.name, {}).get("sv_ml")
         if fa is not None and fb is not None:
-            lines.append(f"FR(SV) {a.label} {fa:.3f} vs {b.label} {fb:.3f} (gain {fa - fb:+.3f})")
-    return ok, "; ".join(lines)
+            ua, ub = d.fr_u.get(a.name, {}).get("sv_ml"), d.fr_u.get(b.name, {}).get("sv_ml")
+            lines.append(f"FR(SV) {a.label} {_pm('fr', fa, ua)} vs {b.label} {_pm('fr', fb, ub)} "
+                         f"(gain {fa - fb:+.3f})")  # fmt: skip
+    return comps, "; ".join(lines)
 
 
 def _transmural_beats_surface(d: _Data):
@@ -236,8 +319,8 @@ def _transmural_beats_surface(d: _Data):
                   == (t.morphology, t.activation, t.stiffness)]  # fmt: skip
     if not pairs:
         return None, "needs a transmural and a surface patch of equal activation and stiffness"
-    ok, lines = _compare(d, pairs)
-    return ok, "; ".join(lines)
+    comps, lines = _compare(d, pairs)
+    return comps, "; ".join(lines)
 
 
 def _surface_restricts_filling(d: _Data):
@@ -248,8 +331,8 @@ def _surface_restricts_filling(d: _Data):
             pairs.append((s, r))
     if not pairs:
         return None, "needs a surface patch and its fibrotic reference"
-    ok, lines = _compare(d, pairs, metrics=("edv_ml",), greater=False)
-    return ok, "; ".join(lines)
+    comps, lines = _compare(d, pairs, metrics=("edv_ml",), greater=False)
+    return comps, "; ".join(lines)
 
 
 def _surface_better_thinned(d: _Data):
@@ -259,15 +342,17 @@ def _surface_better_thinned(d: _Data):
     pairs = [(t, a) for t, a in pairs if all(d.fr.get(n.name, {}).get(m) is not None for n in (t, a) for m in PUMP_METRICS)]
     if not pairs:
         return None, "needs surface patches on both morphologies with their references and the healthy case"
-    ok, lines = True, []
+    comps, lines = [], []
     for thin, acute in pairs:
         parts = []
         for m in PUMP_METRICS:
-            ft, fa = d.fr[thin.name][m], d.fr[acute.name][m]
-            ok &= ft > fa
-            parts.append(f"FR({LABELS[m]}) {ft:.3f} {'>' if ft > fa else '<='} {fa:.3f}")
+            c = Comparison(f"{thin.label} vs {acute.label} FR({LABELS[m]})", "fr", d.fr[thin.name][m],
+                           d.fr[acute.name][m], d.fr_u[thin.name][m], d.fr_u[acute.name][m])  # fmt: skip
+            comps.append(c)
+            parts.append(f"FR({LABELS[m]}) {_pm('fr', c.a, c.u_a)} {'>' if c.diff > 0 else '<='} "
+                         f"{_pm('fr', c.b, c.u_b)}{_note(c)}")  # fmt: skip
         lines.append(f"{thin.label} vs {acute.label}: " + ", ".join(parts))
-    return ok, "; ".join(lines)
+    return comps, "; ".join(lines)
 
 
 FINDINGS: tuple[tuple[str, str, Callable], ...] = (
@@ -289,37 +374,49 @@ FINDINGS: tuple[tuple[str, str, Callable], ...] = (
 """(key, statement, check) of each finding of the paper's Highlights and Discussion (SPEC 10)."""
 
 
-def check_findings(study: Study, values: dict[str, dict[str, float]]) -> list[Finding]:
-    """Check every finding of :data:`FINDINGS` on LV ``values`` (variant name -> metric -> value).
+def check_findings(study: Study, values: dict[str, dict[str, float]],
+                   uncertainties: dict[str, dict[str, float | None]] | None = None) -> list[Finding]:  # fmt: skip
+    """Check every finding of :data:`FINDINGS` on LV ``values`` (variant name -> metric -> value) with their
+    ``uncertainties`` (variant name -> metric -> u, None where unknown; ``uncertainties`` None: the values are
+    exact, as the paper's Table 3 is taken).
 
     ``values`` may cover only some variants (failed ones are left out); a finding whose comparisons are all
-    missing is "not checked" (``holds = None``).
+    missing is "not checked". The verdict rule: :func:`heartpatch.report.uncertainty.verdict`.
     """
-    d = _Data(study, values, fractional_recoveries(study, values))
+    d = _Data(study, values, uncertainties, fractional_recoveries(study, values),
+              fr_uncertainties(study, values, uncertainties, FR_METRICS))  # fmt: skip
     out = []
     for key, statement, check in FINDINGS:
-        holds, detail = check(d)
-        out.append(Finding(key, statement, None if holds is None else bool(holds), detail))
+        comps, detail = check(d)
+        v, decisive = verdict(comps or [])
+        out.append(Finding(key, statement, v, detail, None if decisive is None else decisive.as_dict(),
+                           None if not comps else all(c.diff > 0 for c in comps)))  # fmt: skip
     return out
 
 
 # ==============================================================================================================
 # Tables
 # ==============================================================================================================
-def metrics_rows(study: Study, results: dict[str, VariantResult]) -> list[dict]:
-    """One row per variant: state, LV and RV metrics, LV fractional recoveries, paper values, run facts."""
+def metrics_rows(study: Study, results: dict[str, VariantResult], mesh: MeshUncertainty | None = None) -> list[dict]:
+    """One row per variant: state, LV and RV metrics with their uncertainties ``u_*``, the LV fractional
+    recoveries of every metric with theirs, the paper's values and FR (exact), run facts. Enough to recompute
+    every finding (:func:`record_values`, :func:`check_findings`)."""
     values, paper = model_values(results), paper_values(study)
-    fr, fr_paper = fractional_recoveries(study, values), fractional_recoveries(study, paper)
+    unc = {c: model_uncertainties(results, mesh, c) for c in CHAMBERS}
+    fr, fr_paper = fractional_recoveries(study, values, METRICS), fractional_recoveries(study, paper)
+    fr_u = fr_uncertainties(study, values, unc["LV"], METRICS)
     rows = []
     for name, r in results.items():
         v = r.variant
         row = {"variant": name, "label": v.label, "group": v.group, "reference": v.reference or "",
                "state": r.state}  # fmt: skip
-        for c, m in (("lv", r.lv()), ("rv", r.rv())):
+        for c, m in (("LV", r.lv()), ("RV", r.rv())):
             for k in METRICS:
-                row[f"{c}_{k}"] = None if m is None else m[k]
-        for k in FR_METRICS:
+                row[f"{c.lower()}_{k}"] = None if m is None else m[k]
+                row[f"u_{c.lower()}_{k}"] = unc[c].get(name, {}).get(k)
+        for k in METRICS:
             row[f"fr_{k}"] = fr[name][k]
+            row[f"u_fr_{k}"] = fr_u[name][k]
         for k in FR_METRICS:
             row[f"paper_{k}"] = paper.get(name, {}).get(k)
         for k in FR_METRICS:
@@ -327,9 +424,30 @@ def metrics_rows(study: Study, results: dict[str, VariantResult]) -> list[dict]:
         s = r.summary or {}
         errs = s.get("periodicity_errors") or [None]
         row.update(cycles=s.get("cycles"), periodic=s.get("periodic"), periodicity_error=errs[-1],
+                   uncertainty=uncertainty_status(r), mesh_uncertainty=mesh.source if mesh else MESH_NOT_ESTIMATED,
                    wall_seconds=(r.record or {}).get("wall_seconds"), message=r.message)  # fmt: skip
         rows.append(row)
     return rows
+
+
+def _float(x) -> float | None:
+    if x is None or x == "":
+        return None
+    return float(x)
+
+
+def record_values(rows: list[dict], chamber: str = "LV") -> tuple[dict[str, dict[str, float]],
+                                                                 dict[str, dict[str, float | None]]]:  # fmt: skip
+    """The values and uncertainties of ``chamber`` of the finished variants in a written record (the rows of
+    :func:`metrics_rows`, as dicts or as read back from ``metrics.csv``): the input of :func:`check_findings`."""
+    c = chamber.lower()
+    values, unc = {}, {}
+    for r in rows:
+        if r["state"] != "done":
+            continue
+        values[r["variant"]] = {k: _float(r[f"{c}_{k}"]) for k in METRICS}
+        unc[r["variant"]] = {k: _float(r[f"u_{c}_{k}"]) for k in METRICS}
+    return values, unc
 
 
 def write_csv(rows: list[dict], path: Path) -> Path:

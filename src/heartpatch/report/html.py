@@ -4,10 +4,12 @@
 writes, without recomputing anything,
 
 ``metrics.csv``        one row per variant: LV and RV EDV, ESV, SV, EF, SW, peak pressure, the LV fractional
-                       recoveries FR = (X - X_f) / (X_h - X_f) of SV, SW, EF and peak pressure against the
-                       variant's reference f and the healthy case h, the paper's Table 3 values and their FR,
+                       recoveries FR = (X - X_f) / (X_h - X_f) of each of them against the variant's reference f
+                       and the healthy case h, each with its numerical uncertainty ``u_*``
+                       (:mod:`heartpatch.report.uncertainty`), the paper's Table 3 values and their FR (exact),
                        cycles, periodicity, wall time, or the failure message;
-``findings.json``      the paper's findings checked on this study and on the paper's own table;
+``findings.json``      the paper's findings checked on this study (holds / does not hold / not resolved, with the
+                       difference each verdict rests on and its uncertainty) and on the paper's own table;
 ``figures/``           LV/RV PV loops by group, metrics and FR against the patch activation, fiber stretch
                        lambda_f at t = 0.2 T of selected variants (pyvista, off screen);
 ``report.html``        all of it with the study configuration and provenance.
@@ -29,6 +31,7 @@ from heartpatch.report.figures import (
     plot_recovery_vs_activation,
     render_fiber_stretch,
 )
+from heartpatch.metrics import UNCERTAINTY_METHOD
 from heartpatch.report.findings import (
     FR_METRICS,
     METRICS,
@@ -36,12 +39,20 @@ from heartpatch.report.findings import (
     Finding,
     check_findings,
     fmt,
+    margin_text,
     metrics_rows,
     model_values,
     paper_values,
     write_csv,
 )
 from heartpatch.report.results import VariantResult, collect_results
+from heartpatch.report.uncertainty import (
+    MESH_NOT_ESTIMATED,
+    MESH_UNCERTAINTY_FILE,
+    MeshUncertainty,
+    model_uncertainties,
+    read_mesh_uncertainty,
+)
 from heartpatch.study.spec import Study
 from heartpatch.study.store import read_run_json, read_study_json
 
@@ -52,6 +63,7 @@ th, td { border: 1px solid #ccc; padding: 3px 7px; text-align: right; vertical-a
 th { background: #f0f0f0; } td.l, th.l { text-align: left; }
 tr.failed td { background: #fde2e2; } tr.missing td, tr.outdated td { background: #f7f7f7; color: #888; }
 .holds { color: #1e7d32; font-weight: bold; } .nothold { color: #b71c1c; font-weight: bold; }
+.unres { color: #a15c00; font-weight: bold; }
 .na { color: #888; } img { max-width: 100%; border: 1px solid #ddd; margin: 0.5em 0; }
 pre { background: #f7f7f7; padding: 1em; overflow-x: auto; font-size: 0.8em; } .small { font-size: 0.8em; color: #555; }
 """
@@ -61,11 +73,25 @@ def _e(x) -> str:
     return html.escape(str(x))
 
 
+_CLASS = {"holds": "holds", "does not hold": "nothold", "not resolved": "unres", "not checked": "na"}
+
+
 def _verdict(f: Finding | None) -> str:
     if f is None:
         return '<span class="na">-</span>'
-    cls = {True: "holds", False: "nothold", None: "na"}[f.holds]
-    return f'<span class="{cls}">{f.verdict}</span><br><span class="small">{_e(f.detail)}</span>'
+    margin = margin_text(f)
+    margin = f"<br>rests on {_e(margin)}" if margin else ""
+    return (f'<span class="{_CLASS[f.verdict]}">{f.verdict}</span>{margin}<br>'
+            f'<span class="small">{_e(f.detail)}</span>')  # fmt: skip
+
+
+def _pm(metric: str, x, u, digits=None) -> str:
+    """A table cell's value with its uncertainty below it (± ? when unknown)."""
+    if x is None:
+        return "-"
+    v = fmt(metric, x, False) if digits is None else f"{x:.{digits}f}"
+    us = "± ?" if u is None else f"± {u:.2g}"
+    return f'{v}<br><span class="small">{us}</span>'
 
 
 def _img(path: Path | None, out: Path, caption: str = "") -> str:
@@ -88,8 +114,8 @@ def _metrics_table(rows: list[dict]) -> str:
         if r["state"] != "done":
             cells.append(f'<td class="l" colspan="10">{_e(r["message"])}</td>')
         else:
-            cells += [f"<td>{fmt(k, r[f'lv_{k}'], False)}</td>" for k in METRICS]
-            cells += ["<td>-</td>" if r[f"fr_{k}"] is None else f"<td>{r[f'fr_{k}']:.3f}</td>" for k in FR_METRICS]
+            cells += [f"<td>{_pm(k, r[f'lv_{k}'], r[f'u_lv_{k}'])}</td>" for k in METRICS]
+            cells += [f"<td>{_pm(k, r[f'fr_{k}'], r[f'u_fr_{k}'], 3)}</td>" for k in FR_METRICS]
         cells += [f"<td>{fmt(k, r[f'paper_{k}'], False)}</td>" for k in FR_METRICS]
         cells += ["<td>-</td>" if r[f"paper_fr_{k}"] is None else f"<td>{r[f'paper_fr_{k}']:.3f}</td>"
                   for k in ("sv_ml", "sw_j")]  # fmt: skip
@@ -100,7 +126,8 @@ def _metrics_table(rows: list[dict]) -> str:
 def _rv_table(rows: list[dict]) -> str:
     h = "".join(f"<th>{c}</th>" for c in ("variant", "EDV [mL]", "ESV [mL]", "SV [mL]", "EF", "SW [J]", "peak p [mmHg]"))
     body = "".join(
-        f'<tr><td class="l">{_e(r["label"])}</td>' + "".join(f"<td>{fmt(k, r[f'rv_{k}'], False)}</td>" for k in METRICS)
+        f'<tr><td class="l">{_e(r["label"])}</td>' + "".join(f"<td>{_pm(k, r[f'rv_{k}'], r[f'u_rv_{k}'])}</td>"
+                                                            for k in METRICS)
         + "</tr>" for r in rows if r["state"] == "done"
     )  # fmt: skip
     return f"<table><tr>{h}</tr>{body}</table>"
@@ -139,25 +166,54 @@ def _findings_table(model: list[Finding], paper: list[Finding] | None) -> str:
             '<th class="l">paper, Table 3 (same check)</th></tr>' + "".join(rows) + "</table>")  # fmt: skip
 
 
-def build_report(out: str | Path) -> Path:
+UNCERTAINTY_NOTE = (
+    "Each value carries a numerical uncertainty u: the change of the metric over the last cycle, "
+    "|m(last cycle) - m(previous cycle)|, which is what the periodicity tolerance lets through (unknown, '± ?', "
+    "for a run with a single cycle), plus the mesh error where a mesh-convergence table gives it. FR uncertainties "
+    "are propagated to first order from those of the patch, fibrotic and healthy values. Two uncertainties are "
+    "added (not in quadrature): they are deterministic errors of unknown sign, so only the sum bounds the error "
+    "of a difference. A finding holds when every difference it rests on goes the predicted way by more than its "
+    "uncertainty, does not hold when one goes the other way by more than its uncertainty, and is not resolved "
+    "when one is within it (or its uncertainty is unknown); 'rests on' names the deciding difference. The "
+    "paper's Table 3 has no uncertainties and is taken as exact."
+)
+
+
+def study_findings(study: Study, results: dict[str, VariantResult], mesh: MeshUncertainty | None
+                   ) -> tuple[list[Finding], list[Finding] | None]:  # fmt: skip
+    """The findings on this study's values with their uncertainties, and on the paper's table (exact)."""
+    paper = paper_values(study)
+    findings = check_findings(study, model_values(results), model_uncertainties(results, mesh, "LV"))
+    return findings, (check_findings(study, paper) if paper else None)
+
+
+def _mesh(out: Path, mesh_file: str | Path | None) -> MeshUncertainty | None:
+    return read_mesh_uncertainty(Path(mesh_file) if mesh_file else out / MESH_UNCERTAINTY_FILE)
+
+
+def build_report(out: str | Path, mesh_file: str | Path | None = None) -> Path:
     """Rebuild ``metrics.csv``, ``findings.json``, ``figures/`` and ``report.html`` of a study directory.
 
     Reads only what the runner wrote (``study.json``, ``variants/<name>/``); computes nothing but tables and
-    pictures, so it can be rerun at any time, e.g. while a study is still running.
+    pictures, so it can be rerun at any time, e.g. while a study is still running. ``mesh_file``: a mesh-
+    uncertainty table (:func:`read_mesh_uncertainty`; default ``<out>/mesh_uncertainty.json`` if present).
     """
     out = Path(out)
     study = read_study_json(out)
     results = collect_results(out, study)
+    mesh = _mesh(out, mesh_file)
     fig_dir = out / "figures"
-    rows = metrics_rows(study, results)
+    rows = metrics_rows(study, results, mesh)
     write_csv(rows, out / "metrics.csv")
     values, paper = model_values(results), paper_values(study)
-    findings = check_findings(study, values)
-    findings_paper = check_findings(study, paper) if paper else None
+    findings, findings_paper = study_findings(study, results, mesh)
     atomic_write_json(out / "findings.json", {
         "pump_metrics": list(PUMP_METRICS),
-        "model": [f.__dict__ for f in findings],
-        "paper": None if findings_paper is None else [f.__dict__ for f in findings_paper],
+        "uncertainty": {"method": UNCERTAINTY_METHOD, "combination": "sum (worst case; errors of unknown sign)",
+                        "mesh": mesh.source if mesh else MESH_NOT_ESTIMATED,
+                        "paper": "exact: Table 3 gives no uncertainties"},
+        "model": [f.as_dict() for f in findings],
+        "paper": None if findings_paper is None else [f.as_dict() for f in findings_paper],
     })  # fmt: skip
     pv = plot_pv_groups(study, results, fig_dir)
     act = plot_metrics_vs_activation(study, values, fig_dir / "metrics_vs_activation.png")
@@ -184,6 +240,9 @@ def build_report(out: str | Path) -> Path:
         "<p class='small'>Pump function = LV stroke volume and stroke work (both must agree); the same check is "
         "applied to the paper's Table 3 (its EDV derived as SV / EF). The geometry is not the paper's patient: "
         "absolute values differ, the findings are what should carry over.</p>",
+        f"<p class='small'>{_e(UNCERTAINTY_NOTE)} Mesh part: "
+        f"<b>{_e(mesh.source if mesh else MESH_NOT_ESTIMATED)}</b>"
+        + ("" if mesh else " (the uncertainties are the periodicity part alone, a lower bound)") + ".</p>",
         _findings_table(findings, findings_paper),
         "<h2>Metrics (LV) and fractional recovery</h2>",
         "<p class='small'>FR = (X - X<sub>f</sub>) / (X<sub>h</sub> - X<sub>f</sub>) against each variant's "
@@ -211,23 +270,31 @@ def build_report(out: str | Path) -> Path:
     return atomic_write_text(out / "report.html", "\n".join(parts))
 
 
-def rebuild_and_summarise(out: str | Path, console) -> Path:
+def rebuild_and_summarise(out: str | Path, console, mesh_file: str | Path | None = None) -> Path:
     """Rebuild the report of ``out`` (:func:`build_report`) and print the variant counts and the findings."""
-    path = build_report(out)
+    path = build_report(out, mesh_file)
+    out = Path(out)
     st = read_study_json(out)
     results = collect_results(out, st)
+    mesh = _mesh(out, mesh_file)
     counts = {s: sum(r.state == s for r in results.values()) for s in ("done", "failed", "outdated", "missing")}
     console.print(f"study [bold]{st.name}[/]: " + ", ".join(f"{v} {k}" for k, v in counts.items() if v))
-    paper = paper_values(st)
-    print_findings(check_findings(st, model_values(results)), console, check_findings(st, paper) if paper else None)
+    console.print("[dim]uncertainties: last-cycle change of each metric, added for a difference; "
+                  f"{mesh.source if mesh else MESH_NOT_ESTIMATED}; the paper's table taken as exact[/]")  # fmt: skip
+    findings, paper = study_findings(st, results, mesh)
+    print_findings(findings, console, paper)
     console.print(f"report: {path}")
     return path
 
 
 def print_findings(findings: list[Finding], console, paper: list[Finding] | None = None) -> None:
-    """One line per finding on the console: holds / does not hold, with the numbers (and the paper's verdict)."""
-    style = {True: "green", False: "red", None: "dim"}
+    """Per finding on the console: holds / does not hold / not resolved (and the paper's verdict), the
+    difference the verdict rests on with its uncertainty, and the numbers."""
+    style = {"holds": "green", "does not hold": "red", "not resolved": "yellow", "not checked": "dim"}
     for i, f in enumerate(findings):
         p = f" [dim](paper: {paper[i].verdict})[/]" if paper else ""
-        console.print(f"[{style[f.holds]}]{f.verdict:>13}[/]  {f.statement}{p}\n               [dim]{f.detail}[/]")
+        margin = margin_text(f)
+        margin = f"\n               rests on {margin}" if margin else ""
+        console.print(f"[{style[f.verdict]}]{f.verdict:>13}[/]  {f.statement}{p}{margin}"
+                      f"\n               [dim]{f.detail}[/]", highlight=False)  # fmt: skip
 

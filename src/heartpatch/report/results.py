@@ -20,6 +20,8 @@ class VariantResult:
     record: dict | None = None
     message: str = ""
     path: Path | None = None
+    uncertainty: dict | None = None
+    """The periodicity part of the metrics' uncertainty (:meth:`RunDirectory.uncertainty`) of a finished variant."""
 
     @property
     def run(self) -> RunDirectory | None:
@@ -31,6 +33,10 @@ class VariantResult:
 
     def rv(self) -> dict | None:
         return None if self.summary is None else self.summary["metrics"]["RV"]
+
+    def periodic_uncertainty(self, chamber: str) -> dict[str, float] | None:
+        """metric -> |m(last cycle) - m(previous cycle)| of ``chamber``, None if unknown (no previous cycle)."""
+        return None if self.uncertainty is None else self.uncertainty.get(chamber)
 
 
 def collect_results(out: str | Path, study: Study) -> dict[str, VariantResult]:
@@ -46,7 +52,8 @@ def collect_results(out: str | Path, study: Study) -> dict[str, VariantResult]:
         fail = failure_record(out, name)
         if rec is not None and rec.get("hash") == v.hash:
             run = variant_run(out, name)
-            results[name] = VariantResult(v, "done", run.read_metrics(), rec, path=run.path)
+            results[name] = VariantResult(v, "done", run.read_metrics(), rec, path=run.path,
+                                          uncertainty=run.uncertainty())  # fmt: skip
         elif fail is not None and fail.get("hash") == v.hash:
             results[name] = VariantResult(v, "failed", message=fail.get("message", ""), record=fail)
         elif rec is not None:

@@ -1,0 +1,221 @@
+"""The numerical uncertainty of a study's metrics and the three-way verdict on a difference (issue 14).
+
+Each variant's metric m carries an uncertainty u(m), the sum of
+
+- the **periodicity part**, |m(last cycle) - m(previous cycle)| (:func:`heartpatch.metrics.cycle_change`, stored
+  in ``metrics.json`` by the run, or recomputed from ``traces.csv`` by :meth:`RunDirectory.uncertainty`); unknown
+  (None) for a run without a previous cycle;
+- the **mesh part**, from an optional table (:func:`read_mesh_uncertainty`, ``mesh_uncertainty.json`` in the study
+  directory) once a mesh-convergence study gives one; until then "mesh error not estimated", and the total is the
+  periodicity part alone - a lower bound of the numerical error, never an invented number.
+
+Two uncertainties are combined by :func:`heartpatch.metrics.add_uncertainties` (a sum: deterministic errors of
+unknown sign, where only the worst case bounds the error). The paper's Table 3 has no uncertainties: its values
+are treated as exact (u = 0).
+
+A difference d that a finding predicts to be positive is *decisive* for it when d > u, *against* it when d < -u,
+and *not resolved* when |d| <= u or u is unknown (:class:`Comparison`).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from heartpatch.errors import ConfigError
+from heartpatch.metrics import REPORTED, add_uncertainties, fractional_recovery_uncertainty
+
+MESH_UNCERTAINTY_FILE = "mesh_uncertainty.json"
+"""The optional mesh-uncertainty table in a study results directory (see :func:`read_mesh_uncertainty`)."""
+
+MESH_NOT_ESTIMATED = "mesh error not estimated"
+
+CHAMBERS = ("LV", "RV")
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# the mesh part (a hook for the mesh-convergence study, issue 15)
+# ---------------------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class MeshUncertainty:
+    """Absolute mesh uncertainties (reported units) per chamber and metric: ``default`` for every variant,
+    ``variants`` overriding it per variant; ``source`` says where the numbers come from."""
+
+    source: str
+    default: dict[str, dict[str, float]] = field(default_factory=dict)
+    variants: dict[str, dict[str, dict[str, float]]] = field(default_factory=dict)
+
+    def get(self, variant: str, chamber: str, metric: str) -> float | None:
+        """The mesh uncertainty of one metric, None if the table does not give it."""
+        for table in (self.variants.get(variant, {}), self.default):
+            if metric in table.get(chamber, {}):
+                return table[chamber][metric]
+        return None
+
+
+def _chamber_table(x, where: str) -> dict[str, dict[str, float]]:
+    if not isinstance(x, dict):
+        raise ConfigError(f"{where}: expected a table of chambers ({', '.join(CHAMBERS)})")
+    out = {}
+    for c, ms in x.items():
+        if c not in CHAMBERS or not isinstance(ms, dict):
+            raise ConfigError(f"{where}.{c}: expected a chamber ({', '.join(CHAMBERS)}) with a table of metrics")
+        for m, u in ms.items():
+            if m not in REPORTED:
+                raise ConfigError(f"{where}.{c}.{m}: unknown metric; allowed: {', '.join(REPORTED)}")
+            if isinstance(u, bool) or not isinstance(u, int | float) or not math.isfinite(u) or u < 0:
+                raise ConfigError(f"{where}.{c}.{m}: expected a finite uncertainty >= 0, got {u!r}")
+        out[c] = {m: float(u) for m, u in ms.items()}
+    return out
+
+
+def read_mesh_uncertainty(path: str | Path) -> MeshUncertainty | None:
+    """The mesh-uncertainty table at ``path``, None if there is no such file.
+
+    Format (JSON; absolute values in the reported units, mL, J, mmHg, EF as a fraction)::
+
+        {"source": "mesh study results/conv (coarse vs default vs fine)",
+         "default": {"LV": {"sv_ml": 0.4, "edv_ml": 0.6}, "RV": {...}},
+         "variants": {"surface": {"LV": {"sv_ml": 0.7}}}}
+    """
+    path = Path(path)
+    if not path.is_file():
+        return None
+    try:
+        data = json.loads(path.read_text())
+    except ValueError as exc:
+        raise ConfigError(f"{path}: not valid JSON ({exc})") from exc
+    if not isinstance(data, dict) or not isinstance(data.get("source"), str) or not data["source"].strip():
+        raise ConfigError(f"{path}: needs a 'source' saying where the mesh uncertainties come from")
+    unknown = set(data) - {"source", "default", "variants"}
+    if unknown:
+        raise ConfigError(f"{path}: unknown key(s) {', '.join(sorted(unknown))}; allowed: source, default, variants")
+    variants = data.get("variants", {})
+    if not isinstance(variants, dict):
+        raise ConfigError(f"{path}: 'variants' must be a table of variant names")
+    return MeshUncertainty(data["source"], _chamber_table(data.get("default", {}), f"{path.name}: default"),
+                           {n: _chamber_table(t, f"{path.name}: variants.{n}") for n, t in variants.items()})  # fmt: skip
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# per-variant uncertainties
+# ---------------------------------------------------------------------------------------------------------------
+def total_uncertainty(periodic: dict | None, name: str, chamber: str, mesh: MeshUncertainty | None
+                      ) -> dict[str, float | None]:  # fmt: skip
+    """metric -> u of one chamber: the periodicity part (None if unknown) plus the mesh part where the table
+    gives one (a metric without a mesh entry keeps its periodicity part alone: mesh error not estimated)."""
+    out = {}
+    for m in REPORTED:
+        u = None if periodic is None else periodic.get(m)
+        um = None if mesh is None else mesh.get(name, chamber, m)
+        out[m] = u if um is None else add_uncertainties(u, um)
+    return out
+
+
+def model_uncertainties(results: dict, mesh: MeshUncertainty | None = None, chamber: str = "LV"
+                        ) -> dict[str, dict[str, float | None]]:  # fmt: skip
+    """name -> metric -> u of ``chamber`` of the finished variants (:class:`heartpatch.report.VariantResult`)."""
+    return {n: total_uncertainty(r.periodic_uncertainty(chamber), n, chamber, mesh)
+            for n, r in results.items() if r.state == "done"}  # fmt: skip
+
+
+def uncertainty_status(result) -> str:
+    """How a finished variant's periodicity part was obtained ("last-cycle change", "... from traces.csv") or why
+    it is unknown; empty for variants that are not finished."""
+    rec = result.uncertainty
+    if result.state != "done" or rec is None:
+        return ""
+    if rec.get("LV") is None:
+        return f"unknown: {rec.get('unknown', 'no previous cycle')}"
+    return "last-cycle change" + (" (from traces.csv)" if rec.get("from") else "")
+
+
+def fr_uncertainties(study, values: dict, unc: dict | None, metrics=REPORTED) -> dict[str, dict[str, float | None]]:
+    """u(FR) of every variant with a reference (first-order propagation,
+    :func:`heartpatch.metrics.fractional_recovery_uncertainty`), None where the FR or an uncertainty is unknown;
+    ``unc`` None: exact values (u(FR) = 0 where the FR exists)."""
+    out = {}
+    h = study.healthy
+    for name, v in study.variants.items():
+        f = v.reference
+        row = {}
+        for m in metrics:
+            if name not in values or f not in values or h not in values:
+                row[m] = None
+                continue
+            u3 = (0.0, 0.0, 0.0) if unc is None else tuple(unc.get(n, {}).get(m) for n in (name, f, h))
+            try:
+                row[m] = fractional_recovery_uncertainty(values[name][m], values[f][m], values[h][m], *u3)
+            except ConfigError:  # FR undefined (healthy == fibrotic)
+                row[m] = None
+        out[name] = row
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# one difference a finding rests on
+# ---------------------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Comparison:
+    """A difference a finding predicts: ``a`` > ``b`` (``expect`` ">") or ``a`` < ``b`` ("<"), with the
+    uncertainties ``u_a``, ``u_b`` of the two sides (None: unknown; 0: exact)."""
+
+    what: str
+    metric: str
+    a: float
+    b: float
+    u_a: float | None
+    u_b: float | None
+    expect: str = ">"
+
+    @property
+    def diff(self) -> float:
+        """The difference in the predicted direction (> 0 supports the finding)."""
+        return self.a - self.b if self.expect == ">" else self.b - self.a
+
+    @property
+    def u(self) -> float | None:
+        """The uncertainty of the difference: u_a + u_b (:func:`add_uncertainties`)."""
+        return add_uncertainties(self.u_a, self.u_b)
+
+    @property
+    def state(self) -> str:
+        """"supports" (d > u), "contradicts" (d < -u) or "unresolved" (|d| <= u, or u unknown)."""
+        u = self.u
+        if u is None or abs(self.diff) <= u:
+            return "unresolved"
+        return "supports" if self.diff > 0 else "contradicts"
+
+    def strength(self) -> tuple[float, float]:
+        """How firmly the difference decides (smaller = weaker): d / u, then d relative to the values."""
+        d, u = self.diff, self.u
+        scale = max(abs(self.a), abs(self.b), 1e-300)
+        if u is None:
+            return (-math.inf, d / scale)
+        t = d / u if u > 0 else (math.copysign(math.inf, d) if d != 0 else 0.0)
+        return (t, d / scale)
+
+    def as_dict(self) -> dict:
+        return {"comparison": self.what, "metric": self.metric, "a": self.a, "b": self.b, "expect": self.expect,
+                "difference": self.diff, "uncertainty": self.u, "u_a": self.u_a, "u_b": self.u_b,
+                "state": self.state}  # fmt: skip
+
+
+def verdict(comparisons: list[Comparison]) -> tuple[str, Comparison | None]:
+    """The verdict on a finding from the differences it rests on, and the one that decides it.
+
+    "does not hold" if one difference is against it beyond its uncertainty (decided by the clearest such);
+    else "not resolved" if one is within its uncertainty or of unknown uncertainty (the weakest such);
+    else "holds" (decided by the weakest difference: the margin the finding rests on).
+    """
+    if not comparisons:
+        return "not checked", None
+    against = [c for c in comparisons if c.state == "contradicts"]
+    open_ = [c for c in comparisons if c.state == "unresolved"]
+    if against:
+        return "does not hold", min(against, key=Comparison.strength)
+    if open_:
+        return "not resolved", min(open_, key=Comparison.strength)
+    return "holds", min(comparisons, key=Comparison.strength)
