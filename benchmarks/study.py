@@ -3,7 +3,13 @@
 Runs ``heartpatch study paper --preset PRESET --jobs JOBS --out DIR`` (a fresh DIR unless ``--out`` names a finished
 run, whose recorded times are then summarised without recomputing) and writes the figures to
 ``benchmarks/results/study_<preset>.{json,md}``: total wall time, per-variant wall time (each variant is one
-process; ``jobs`` of them at a time), cycles run and the periodicity error of the last cycle.
+process; ``jobs`` of them at a time), cycles run and the periodicity error of the last cycle, and the full record
+of the results (:func:`heartpatch.report.record.study_record`): per variant LV and RV EDV, ESV, SV, EF, SW, peak
+pressure and the LV fractional recoveries, each with its numerical uncertainty, and the findings' verdicts, so
+that every finding can be recomputed from the JSON alone (``findings_from_record``).
+
+Records written before this (study_default.json, study_quick.json of December 2026) hold the LV SV only; their
+result directories are gone, so they cannot be re-summarised and stay as they are until the next run.
 
     python benchmarks/study.py --preset quick              # the README's main job (~20 min on 2 cores)
     python benchmarks/study.py --preset default --out DIR  # the 22 variants on the default heart (hours)
@@ -26,12 +32,15 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _common  # noqa: E402
 
+from heartpatch.report.record import study_record  # noqa: E402
 from heartpatch.study import read_run_json, variant_run  # noqa: E402
 
 
 def summarise(out: Path) -> dict:
-    """Per-variant figures from a finished study directory (its run.json and each variant's metrics.json)."""
+    """Per-variant figures from a finished study directory (its run.json, each variant's metrics.json) and the
+    full record of its results with uncertainties and findings (:func:`study_record`)."""
     run = read_run_json(out)
+    record = study_record(out)
     rows = {}
     for name, v in run["variants"].items():
         row = {"state": v["state"], "seconds": v["seconds"]}
@@ -41,9 +50,19 @@ def summarise(out: Path) -> dict:
             row.update(cycles=m.get("cycles"), periodicity_error=(m.get("periodicity_errors") or [None])[-1],
                        dofs=m.get("dofs"), lv_sv_ml=m["metrics"]["LV"]["sv_ml"],
                        seconds_per_cycle=m.get("seconds_per_cycle"))  # fmt: skip
+        rec = record["variants"].get(name, {})
+        row.update({k: rec[k] for k in ("metrics", "fr", "uncertainty") if k in rec})
         rows[name] = row
     return {"study": run["study"], "preset": run["preset"], "jobs": run["jobs"], "wall_seconds": run["wall_seconds"],
-            "variants": rows}  # fmt: skip
+            "uncertainty": record["uncertainty"], "variants": rows, "findings": record["findings"],
+            "findings_paper": record["findings_paper"]}  # fmt: skip
+
+
+def _pm(x: dict | None, digits: int) -> str:
+    if not x or x.get("value") is None:
+        return ""
+    u = x.get("uncertainty")
+    return f"{x['value']:.{digits}f} ± {'?' if u is None else f'{u:.2g}'}"
 
 
 def main() -> None:
@@ -82,14 +101,22 @@ def main() -> None:
         f"total wall time: {data['wall_seconds']:.0f} s ({data['wall_seconds'] / 60:.1f} min) for "
         f"{len(data['variants'])} variants, {data['jobs']} at a time{split}\n",
         *(f"remark: {r}\n" for r in args.remark),
-        "| variant | state | wall s | cycles | periodicity error (last cycle) | LV SV mL |",
-        "|---|---|---|---|---|---|",
+        f"uncertainties: {data['uncertainty']['method']}; {data['uncertainty']['mesh']}; the paper's table exact\n",
+        "| variant | state | wall s | cycles | periodicity error (last cycle) | LV EDV mL | LV SV mL | LV EF | LV SW J "
+        "| LV peak mmHg | FR SV | FR SW |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, r in data["variants"].items():
         err = r.get("periodicity_error")
-        sv = r.get("lv_sv_ml")
+        lv, fr = r.get("metrics", {}).get("LV", {}), r.get("fr", {})
         lines.append(f"| {name} | {r['state']} | {r['seconds']:.0f} | {r.get('cycles', '')} | "
-                     f"{'' if err is None else f'{err:.1e}'} | {'' if sv is None else f'{sv:.2f}'} |")  # fmt: skip
+                     f"{'' if err is None else f'{err:.1e}'} | {_pm(lv.get('edv_ml'), 2)} | {_pm(lv.get('sv_ml'), 2)} | "
+                     f"{_pm(lv.get('ef'), 4)} | {_pm(lv.get('sw_j'), 4)} | {_pm(lv.get('p_peak_mmhg'), 1)} | "
+                     f"{_pm(fr.get('sv_ml'), 3)} | {_pm(fr.get('sw_j'), 3)} |")  # fmt: skip
+    lines += ["", "| finding | verdict | rests on | paper's table |", "|---|---|---|---|"]
+    for i, f in enumerate(data["findings"]):
+        p = (data["findings_paper"] or [None] * len(data["findings"]))[i]
+        lines.append(f"| {f['statement']} | {f['verdict']} | {f['margin_text']} | {p['verdict'] if p else ''} |")
     _common.write(f"study_{data['preset'] or 'default'}", data, "\n".join(lines) + "\n")
 
 

@@ -153,3 +153,68 @@ def test_last_cycle():
         last_cycle(t[:10], x[:10], T=T)
     with pytest.raises(ConfigError, match="does not match"):
         last_cycle(t, x[:-1], T=T)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# uncertainties (issue 14)
+# ----------------------------------------------------------------------------------------------------------
+def test_fractional_recovery_uncertainty_is_the_first_order_worst_case():
+    """u_FR = (u_p + |FR - 1| u_f + |FR| u_h) / |x_h - x_f|: checked against the extreme FR over the corners of
+    the uncertainty box (exact to first order for small uncertainties) and against the partial derivatives."""
+    from itertools import product
+
+    from heartpatch.metrics import fractional_recovery_uncertainty
+
+    xp, xf, xh = 58.3, 57.9, 66.8
+    up, uf, uh = 0.02, 0.03, 0.015
+    u = fractional_recovery_uncertainty(xp, xf, xh, up, uf, uh)
+    fr = fractional_recovery(xp, xf, xh)
+    corners = [fractional_recovery(xp + a * up, xf + b * uf, xh + c * uh) for a, b, c in product((-1, 1), repeat=3)]
+    assert max(abs(x - fr) for x in corners) == pytest.approx(u, rel=1e-2)
+    # one uncertainty at a time: the partial derivative times it
+    eps = 1e-7
+    for k, (du, args) in enumerate(((up, (xp + eps, xf, xh)), (uf, (xp, xf + eps, xh)), (uh, (xp, xf, xh + eps)))):
+        only = [0.0, 0.0, 0.0]
+        only[k] = du
+        slope = (fractional_recovery(*args) - fr) / eps
+        assert fractional_recovery_uncertainty(xp, xf, xh, *only) == pytest.approx(abs(slope) * du, rel=1e-5)
+    # exact values: exact FR; an unknown uncertainty: unknown
+    assert fractional_recovery_uncertainty(xp, xf, xh, 0.0, 0.0, 0.0) == 0.0
+    assert fractional_recovery_uncertainty(xp, xf, xh, up, None, uh) is None
+    with pytest.raises(ConfigError, match="undefined"):
+        fractional_recovery_uncertainty(1.0, 2.0, 2.0, 0.1, 0.1, 0.1)
+
+
+def test_cycle_change_and_the_sum_of_uncertainties():
+    from heartpatch.metrics import REPORTED, add_uncertainties, cycle_change, uncertainty_record
+
+    last = {c: {k: 10.0 + i for i, k in enumerate(REPORTED)} for c in ("LV", "RV")}
+    prev = {c: {k: 10.0 + i + (0.25 if c == "LV" else -0.5) for i, k in enumerate(REPORTED)} for c in ("LV", "RV")}
+    ch = cycle_change(last, prev)
+    assert all(ch["LV"][k] == pytest.approx(0.25) for k in REPORTED)
+    assert all(ch["RV"][k] == pytest.approx(0.5) for k in REPORTED)
+    assert cycle_change(last, None) is None
+    rec = uncertainty_record(last, None, "1 cycle(s) run")
+    assert rec["LV"] is None and rec["RV"] is None and rec["unknown"] == "1 cycle(s) run"
+    assert add_uncertainties(0.1, 0.2, 0.3) == pytest.approx(0.6)
+    assert add_uncertainties(0.1, None) is None
+
+
+def test_cycle_metrics_of_two_cycles_give_their_change():
+    """Two valve-timed box loops differing by 1 mL in EDV: the change of EDV is 1 mL, of ESV 0, of SV 1 mL."""
+    from heartpatch.metrics import cycle_change, cycle_metrics
+
+    def cycle(edv):
+        V, p = _rectangle_ccw(50 * ML_TO_MM3, edv * ML_TO_MM3, 8 * MMHG_TO_KPA, 110 * MMHG_TO_KPA)
+        dV = np.gradient(V)
+        tr = {"t": np.linspace(0, 1, V.size), "p_LV": p, "V_LV": V, "q_mv": np.maximum(dV, 0) * 1e3,
+              "q_av": np.maximum(-dV, 0) * 1e3}
+        tr.update(p_RV=tr["p_LV"] * 0.3, V_RV=tr["V_LV"], q_tv=tr["q_mv"], q_pv=tr["q_av"])
+        return cycle_metrics(tr, slice(None))
+
+    a, b = cycle(120.0), cycle(121.0)
+    ch = cycle_change(b, a)
+    assert ch["LV"]["edv_ml"] == pytest.approx(1.0, rel=1e-6)
+    assert ch["LV"]["esv_ml"] == pytest.approx(0.0, abs=1e-9)
+    assert ch["LV"]["sv_ml"] == pytest.approx(1.0, rel=1e-6)
+    assert ch["LV"]["p_peak_mmhg"] == pytest.approx(0.0, abs=1e-9)

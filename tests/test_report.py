@@ -18,6 +18,7 @@ from heartpatch.report import (
     check_findings,
     collect_results,
     fractional_recoveries,
+    margin_text,
     paper_values,
 )
 from heartpatch.study import RECORD, VARIANTS_DIR, load_study, parse_study, variant_run, write_study_json
@@ -102,6 +103,73 @@ def test_each_finding_can_fail(paper, key):
     assert findings[key].verdict == "does not hold"
     # the other findings are untouched by this one wrong number
     assert all(f.holds for k, f in findings.items() if k != key), {k: f.detail for k, f in findings.items() if not f.holds}
+
+
+# ----------------------------------------------------------------------------------------------------------
+# verdicts against the numerical uncertainty: holds / does not hold / not resolved
+# ----------------------------------------------------------------------------------------------------------
+U_SMALL = {"sv_ml": 0.002, "sw_j": 0.0125 * 0.002, "edv_ml": 0.002, "esv_ml": 0.002, "ef": 1e-5, "p_peak_mmhg": 0.004}
+"""Uncertainties below every difference of the synthetic heart and of its breakers."""
+BROKEN = {"fibrotic_pumps_less": "thinned_fibrotic", "monotone_in_activation": "active_30",
+          "fiber_order": "longitudinal", "alignment_benefit_grows": "aligned_80",
+          "softer_helps_stiffer_hurts": "stiffer", "transmural_beats_surface": "soft_surface",
+          "surface_restricts_filling": "thin_soft_surface", "surface_better_thinned": "active_thin_surface"}
+"""The variant whose one wrong number each breaker sets."""
+
+
+def _unc(values, **override):
+    """U_SMALL for every variant; ``name=factor`` scales one variant's uncertainties (None: unknown)."""
+    out = {n: dict(U_SMALL) for n in values}
+    for n, f in override.items():
+        out[n] = {k: None if f is None else f * u for k, u in U_SMALL.items()}
+    return out
+
+
+@pytest.mark.parametrize("key", [k for k, *_ in FINDINGS])
+def test_each_finding_holds_fails_or_is_not_resolved_against_its_uncertainty(paper, key):
+    """Each finding rule can come out each way: it holds when its differences exceed their uncertainty, does not
+    hold when one goes the wrong way by more than it, and is not resolved when that wrong way is within it."""
+    good = synthetic_values(paper)
+    bad = BREAKERS[key](good)
+    by = lambda values, unc: {f.key: f for f in check_findings(paper, values, unc)}  # noqa: E731
+    holds = by(good, _unc(good))[key]
+    assert holds.verdict == "holds" and holds.holds is True, holds.detail
+    assert holds.margin["difference"] > holds.margin["uncertainty"] > 0
+    fails = by(bad, _unc(bad))[key]
+    assert fails.verdict == "does not hold" and fails.holds is False, fails.detail
+    assert fails.margin["difference"] < -fails.margin["uncertainty"] < 0
+    assert paper.variants[BROKEN[key]].label in fails.margin["comparison"]
+    # the same wrong number, but the variant it belongs to is 2500 times less certain: within its uncertainty
+    open_ = by(bad, _unc(bad, **{BROKEN[key]: 2500.0}))[key]
+    assert open_.verdict == "not resolved" and open_.holds is None, open_.detail
+    assert abs(open_.margin["difference"]) <= open_.margin["uncertainty"]
+    assert paper.variants[BROKEN[key]].label in open_.margin["comparison"]
+    assert open_.signs_agree is False  # the signs alone would have said "does not hold"
+    # an unknown uncertainty cannot resolve anything
+    unknown = by(good, _unc(good, **{BROKEN[key]: None}))[key]
+    assert unknown.verdict == "not resolved" and "uncertainty unknown" in margin_text(unknown)
+    assert unknown.signs_agree is True
+
+
+def test_the_margin_is_the_weakest_difference_and_is_reported_in_numbers(paper):
+    """'holds' rests on the difference nearest to its uncertainty; its numbers are in the margin text."""
+    values = synthetic_values(paper)
+    f = {f.key: f for f in check_findings(paper, values, _unc(values))}["softer_helps_stiffer_hurts"]
+    # softer vs basic and basic vs stiffer differ by 0.08 mL SV (u 0.004) and 0.001 J SW (u 5e-5): SV decides
+    # (ratio 20 for both; the SV difference is the smaller relative to its values)
+    assert f.margin["metric"] in ("sv_ml", "sw_j")
+    assert f.margin["difference"] == pytest.approx(0.08 if f.margin["metric"] == "sv_ml" else 0.001, rel=1e-6)
+    assert f.margin["uncertainty"] == pytest.approx(2 * U_SMALL[f.margin["metric"]])
+    assert "difference +" in margin_text(f) and "uncertainty" in margin_text(f)
+    assert "± 0.002" in f.detail
+
+
+def test_paper_table_is_taken_as_exact(paper):
+    """Without uncertainties the values are exact: the margin says so and the verdicts are the sign checks."""
+    for f in check_findings(paper, paper_values(paper)):
+        assert f.verdict in ("holds", "does not hold") and f.margin["uncertainty"] == 0.0
+        assert f.holds is f.signs_agree
+        assert "exact values" in margin_text(f)
 
 
 def test_findings_on_the_papers_own_table(paper):

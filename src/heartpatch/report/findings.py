@@ -235,9 +235,8 @@ def _monotone_in_activation(d: _Data):
     for (_morph, fibers, stiff), s in series.items():
         parts = []
         for m in PUMP_METRICS:
-            cs = [Comparison(f"{fibers}, stiffness x{stiff:g}, {LABELS[m]} at {_pct(b.traits.activation)} vs "
-                             f"{_pct(a.traits.activation)}", m, d.x(b, m), d.x(a, m), d.u(b, m), d.u(a, m))
-                  for a, b in zip(s, s[1:], strict=False)]  # fmt: skip
+            cs = [Comparison(f"{b.label} vs {a.label} {LABELS[m]}", m, d.x(b, m), d.x(a, m), d.u(b, m), d.u(a, m))
+                  for a, b in zip(s, s[1:], strict=False)]
             comps += cs
             inc = all(c.diff > 0 for c in cs)
             notes = "".join(dict.fromkeys(_note(c) for c in cs))
@@ -275,7 +274,8 @@ def _alignment_benefit_grows(d: _Data):
         for m in PUMP_METRICS:
             gain = [d.x(by[a, "native"], m) - d.x(by[a, "circumferential"], m) for a in acts]
             u = [add_uncertainties(d.u(by[a, "native"], m), d.u(by[a, "circumferential"], m)) for a in acts]
-            cs = [Comparison(f"native - circumferential {LABELS[m]} at {_pct(acts[i + 1])} vs {_pct(acts[i])}", m,
+            pair = {a: f"{by[a, 'native'].label} - {by[a, 'circumferential'].label}" for a in acts}
+            cs = [Comparison(f"native - circumferential {LABELS[m]}: {pair[acts[i + 1]]} vs {pair[acts[i]]}", m,
                              gain[i + 1], gain[i], u[i + 1], u[i]) for i in range(len(acts) - 1)]  # fmt: skip
             comps += cs
             inc = all(c.diff > 0 for c in cs)

@@ -1,0 +1,58 @@
+"""A study's record: every metric of every variant with its uncertainty, and the findings recomputed from it.
+
+:func:`study_record` is what ``benchmarks/study.py`` keeps in ``benchmarks/results/study_<preset>.json`` (the
+same numbers as the report's ``metrics.csv``): per variant LV and RV EDV, ESV, SV, EF, SW, peak pressure, the
+periodicity error, the LV fractional recovery of each metric, each ``{"value": x, "uncertainty": u}`` (u None if
+unknown), and the findings' verdicts. :func:`findings_from_record` recomputes the verdicts from a record alone
+(with the study file for who is who), so a stored record can be checked without the result directories.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from heartpatch.metrics import UNCERTAINTY_METHOD
+from heartpatch.report.findings import METRICS, Finding, check_findings, metrics_rows
+from heartpatch.report.html import study_findings
+from heartpatch.report.results import collect_results
+from heartpatch.report.uncertainty import CHAMBERS, MESH_NOT_ESTIMATED, MESH_UNCERTAINTY_FILE, read_mesh_uncertainty
+from heartpatch.study.spec import Study
+from heartpatch.study.store import read_study_json
+
+
+def study_record(out: str | Path, mesh_file: str | Path | None = None) -> dict:
+    """The record of the study in the results directory ``out`` (module docstring)."""
+    out = Path(out)
+    study = read_study_json(out)
+    results = collect_results(out, study)
+    mesh = read_mesh_uncertainty(Path(mesh_file) if mesh_file else out / MESH_UNCERTAINTY_FILE)
+    variants = {}
+    for row in metrics_rows(study, results, mesh):
+        rec = {"state": row["state"], "cycles": row["cycles"], "periodicity_error": row["periodicity_error"],
+               "uncertainty": row["uncertainty"]}  # fmt: skip
+        if row["state"] == "done":
+            rec["metrics"] = {c: {k: {"value": row[f"{c.lower()}_{k}"], "uncertainty": row[f"u_{c.lower()}_{k}"]}
+                                  for k in METRICS} for c in CHAMBERS}  # fmt: skip
+            rec["fr"] = {k: {"value": row[f"fr_{k}"], "uncertainty": row[f"u_fr_{k}"]} for k in METRICS}
+        else:
+            rec["message"] = row["message"]
+        variants[row["variant"]] = rec
+    findings, paper = study_findings(study, results, mesh)
+    return {
+        "study": study.name, "preset": study.preset,
+        "uncertainty": {"method": UNCERTAINTY_METHOD, "mesh": mesh.source if mesh else MESH_NOT_ESTIMATED,
+                        "paper": "exact: Table 3 gives no uncertainties"},
+        "variants": variants,
+        "findings": [f.as_dict() for f in findings],
+        "findings_paper": None if paper is None else [f.as_dict() for f in paper],
+    }  # fmt: skip
+
+
+def findings_from_record(study: Study, record: dict, chamber: str = "LV") -> list[Finding]:
+    """The findings recomputed from a :func:`study_record` (e.g. read back from JSON) and the study's file."""
+    values, unc = {}, {}
+    for name, rec in record["variants"].items():
+        if rec["state"] == "done":
+            values[name] = {k: x["value"] for k, x in rec["metrics"][chamber].items()}
+            unc[name] = {k: x["uncertainty"] for k, x in rec["metrics"][chamber].items()}
+    return check_findings(study, values, unc)
