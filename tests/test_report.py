@@ -288,7 +288,8 @@ def _write_variant(out, v, lv, uncertainty="stored", previous=None, cycles=3):
     rd = variant_run(out, v.name)
     rd.create()
     lvm = _lv_metrics(*lv)
-    rvm = {k: 0.5 * x for k, x in lvm.items()}
+    rvm = {**{k: 0.8 * lvm[k] for k in ("edv_ml", "esv_ml", "sv_ml")}, "ef": lvm["ef"], "sw_j": 0.24 * lvm["sw_j"],
+           "p_peak_mmhg": 0.3 * lvm["p_peak_mmhg"]}  # the RV of the traces: 0.8 V_LV, 0.3 p_LV
     n = 200
     tr = _cycles([previous or lv] * (cycles - 1) + [lv], n)
     summary = {"name": v.name, "metrics": {"LV": lvm, "RV": rvm}, "cycles": cycles,
@@ -387,6 +388,148 @@ def test_report_rebuild_from_results(results_dir):
     assert res.exit_code == 0, res.output
     assert "holds" in res.output
     assert {p: p.stat().st_mtime_ns for p in (out / VARIANTS_DIR).rglob("*")} == before
+
+
+def test_every_metric_is_kept_with_its_uncertainty(results_dir):
+    """metrics.csv: LV and RV metrics and the LV FR of each metric, each with u; stored uncertainties are used,
+    an older result's are recomputed from its traces (the change from the previous cycle)."""
+    out, study, lv = results_dir
+    build_report(out)
+    with open(out / "metrics.csv") as fh:
+        rows = {r["variant"]: r for r in csv.DictReader(fh)}
+    for c in ("lv", "rv"):
+        for k in ("edv_ml", "esv_ml", "sv_ml", "ef", "sw_j", "p_peak_mmhg"):
+            assert rows["basic"][f"{c}_{k}"] != "" and rows["basic"][f"u_{c}_{k}"] != ""
+    for k in ("edv_ml", "esv_ml", "sv_ml", "ef", "sw_j", "p_peak_mmhg"):
+        assert f"fr_{k}" in rows["basic"] and f"u_fr_{k}" in rows["basic"]
+    assert float(rows["basic"]["u_lv_sv_ml"]) == pytest.approx(U_STORED["sv_ml"])
+    assert float(rows["basic"]["u_rv_edv_ml"]) == pytest.approx(0.5 * U_STORED["edv_ml"])
+    assert rows["basic"]["uncertainty"] == "last-cycle change"
+    # 'surface': the previous cycles' loop was (181.3, 131.1, 98.5) against the last (181, 131, 98)
+    surf = rows["surface"]
+    assert surf["uncertainty"] == "last-cycle change (from traces.csv)"
+    # (to the valve timing of the 200-sample loop: ED and ES are taken at the first sample past valve closure)
+    assert float(surf["u_lv_edv_ml"]) == pytest.approx(0.3, abs=1e-2)
+    assert float(surf["u_lv_esv_ml"]) == pytest.approx(0.1, abs=1e-2)
+    assert float(surf["u_lv_sv_ml"]) == pytest.approx(0.2, abs=1e-2)
+    assert float(surf["u_lv_p_peak_mmhg"]) == pytest.approx(0.5, abs=2e-3)
+    assert float(surf["u_rv_edv_ml"]) == pytest.approx(0.8 * 0.3, abs=1e-2)
+    # FR uncertainty of 'surface' by first-order propagation from its u, the fibrotic and the healthy u
+    sv = {n: lv[n]["sv_ml"] for n in lv}
+    fr = (sv["surface"] - sv["fibrotic"]) / (sv["healthy"] - sv["fibrotic"])
+    u = (float(surf["u_lv_sv_ml"]) + abs(fr - 1) * U_STORED["sv_ml"] + abs(fr) * U_STORED["sv_ml"]) / abs(
+        sv["healthy"] - sv["fibrotic"])  # fmt: skip
+    assert float(surf["u_fr_sv_ml"]) == pytest.approx(u, rel=1e-6)
+    assert surf["mesh_uncertainty"] == "mesh error not estimated"
+    text = (out / "report.html").read_text()
+    assert "mesh error not estimated" in text and "rests on" in text and "± 0.1" in text
+    fj = json.loads((out / "findings.json").read_text())
+    assert fj["uncertainty"]["mesh"] == "mesh error not estimated"
+    assert "exact" in fj["uncertainty"]["paper"]
+
+
+def test_findings_recomputed_from_the_written_record_agree(results_dir, tmp_path):
+    """The record alone (metrics.csv, or the JSON record of benchmarks/study.py) gives the findings.json
+    verdicts and margins again."""
+    from heartpatch.report import record_values
+    from heartpatch.report.record import findings_from_record, study_record
+
+    out, study, _ = results_dir
+    _write_variant(out, study.variants["active_50"], LV["active_50"], {**U_STORED, "sv_ml": 4.0})  # unresolved
+    build_report(out)
+    written = json.loads((out / "findings.json").read_text())["model"]
+    verdicts = {f["key"]: f["verdict"] for f in written}
+    assert verdicts["monotone_in_activation"] == "not resolved" and verdicts["fibrotic_pumps_less"] == "holds"
+    with open(out / "metrics.csv") as fh:
+        again = check_findings(study, *record_values(list(csv.DictReader(fh))))
+    assert {f.key: f.verdict for f in again} == verdicts
+    for f, w in zip(again, written, strict=True):
+        assert (f.margin is None) == (w["margin"] is None)
+        if f.margin:
+            assert f.margin["comparison"] == w["margin"]["comparison"]
+            assert f.margin["difference"] == pytest.approx(w["margin"]["difference"], rel=1e-6)
+            assert f.margin["uncertainty"] == pytest.approx(w["margin"]["uncertainty"], rel=1e-6)
+    record = json.loads(json.dumps(study_record(out)))  # as stored in benchmarks/results
+    assert [f["verdict"] for f in record["findings"]] == [verdicts[k] for k in verdicts]
+    assert {f.key: f.verdict for f in findings_from_record(study, record)} == verdicts
+    basic = record["variants"]["basic"]
+    assert set(basic["metrics"]) == {"LV", "RV"} and basic["metrics"]["RV"]["sv_ml"]["uncertainty"] is not None
+    assert basic["fr"]["sv_ml"]["uncertainty"] is not None and basic["periodicity_error"] == 5e-4
+    assert record["variants"]["half"]["state"] == "failed"
+
+
+def test_a_single_cycle_leaves_the_uncertainty_unknown_and_the_finding_not_resolved(results_dir):
+    from typer.testing import CliRunner
+
+    from heartpatch.cli import app
+
+    out, study, _ = results_dir
+    _write_variant(out, study.variants["active_50"], LV["active_50"], "traces", cycles=1)
+    res = CliRunner().invoke(app, ["report", str(out)])
+    assert res.exit_code == 0, res.output
+    by = {f["key"]: f for f in json.loads((out / "findings.json").read_text())["model"]}
+    assert by["monotone_in_activation"]["verdict"] == "not resolved"
+    assert "uncertainty unknown" in by["monotone_in_activation"]["margin_text"]
+    assert by["fibrotic_pumps_less"]["verdict"] == "holds"
+    with open(out / "metrics.csv") as fh:
+        row = next(r for r in csv.DictReader(fh) if r["variant"] == "active_50")
+    assert row["u_lv_sv_ml"] == "" and row["uncertainty"].startswith("unknown: 1 cycle")
+    text = " ".join(res.output.split())  # the console wraps lines
+    assert "not resolved" in text and "rests on" in text and "uncertainty unknown" in text
+    assert "mesh error not estimated" in text
+
+
+def test_a_mesh_uncertainty_table_adds_to_the_periodicity_part(results_dir):
+    from typer.testing import CliRunner
+
+    from heartpatch.cli import app
+
+    out, study, _ = results_dir
+    table = {"source": "convergence study conv/ (coarse, default, fine)", "default": {"LV": {"sv_ml": 0.5}},
+             "variants": {"basic": {"LV": {"sv_ml": 1.5}}}}  # fmt: skip
+    (out / "mesh_uncertainty.json").write_text(json.dumps(table))
+    build_report(out)
+    with open(out / "metrics.csv") as fh:
+        rows = {r["variant"]: r for r in csv.DictReader(fh)}
+    assert float(rows["healthy"]["u_lv_sv_ml"]) == pytest.approx(U_STORED["sv_ml"] + 0.5)
+    assert float(rows["basic"]["u_lv_sv_ml"]) == pytest.approx(U_STORED["sv_ml"] + 1.5)
+    assert float(rows["healthy"]["u_lv_edv_ml"]) == pytest.approx(U_STORED["edv_ml"])  # no mesh entry
+    assert rows["healthy"]["mesh_uncertainty"] == table["source"]
+    assert table["source"] in (out / "report.html").read_text()
+    # basic vs active_50: SV 53 -> 57 mL, u = 1.6 + 0.6: still resolved
+    by = {f["key"]: f for f in json.loads((out / "findings.json").read_text())["model"]}
+    assert by["monotone_in_activation"]["verdict"] == "holds"
+    assert by["monotone_in_activation"]["margin"]["uncertainty"] == pytest.approx(2.2)
+    (out / "mesh_uncertainty.json").write_text(json.dumps({"source": "x", "default": {"LV": {"sv": 0.5}}}))
+    res = CliRunner().invoke(app, ["report", str(out)])
+    assert res.exit_code != 0 and "unknown metric" in str(res.exception)
+    res = CliRunner().invoke(app, ["report", str(out), "--mesh-uncertainty", str(out / "nowhere.json")])
+    assert res.exit_code != 0 and "no such file" in str(res.exception)
+
+
+def test_the_benchmark_record_keeps_every_metric(results_dir):
+    """benchmarks/study.py: the record of a finished study has every metric with its uncertainty and the
+    verdicts, next to the timings."""
+    import importlib.util
+    import pathlib
+
+    out, study, _ = results_dir
+    (out / "run.json").write_text(json.dumps({
+        "study": study.name, "preset": None, "jobs": 2, "wall_seconds": 100.0,
+        "variants": {n: {"state": "done", "seconds": 10.0} for n in LV}}))  # fmt: skip
+    path = pathlib.Path(__file__).resolve().parent.parent / "benchmarks" / "study.py"
+    spec = importlib.util.spec_from_file_location("benchmark_study", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    data = mod.summarise(out)
+    row = data["variants"]["surface"]
+    assert row["lv_sv_ml"] == pytest.approx(50.0)
+    for c in ("LV", "RV"):
+        assert set(row["metrics"][c]) == {"edv_ml", "esv_ml", "sv_ml", "ef", "sw_j", "p_peak_mmhg"}
+    assert row["metrics"]["LV"]["edv_ml"]["uncertainty"] == pytest.approx(0.3, abs=1e-2)
+    assert row["fr"]["sv_ml"]["value"] is not None
+    assert [f["key"] for f in data["findings"]] == [k for k, *_ in FINDINGS]
+    assert data["uncertainty"]["mesh"] == "mesh error not estimated"
 
 
 def test_fiber_stretch_uses_the_last_cycle_and_notes_a_missing_snapshot(results_dir):

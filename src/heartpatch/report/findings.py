@@ -119,7 +119,8 @@ def margin_text(f: Finding) -> str:
         return ""
     metric = m["metric"]
     u = m["uncertainty"]
-    us = "uncertainty unknown" if u is None else "exact values" if u == 0 else f"uncertainty {_num(metric, u)}"
+    us = ("uncertainty unknown" if u is None else "exact values" if u == 0
+          else f"uncertainty {u:.2g} {UNITS.get(metric, '')}".rstrip())  # fmt: skip
     return f"{m['comparison']}: difference {_num(metric, m['difference'], sign=True)}, {us}"
 
 
