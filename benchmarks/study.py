@@ -109,10 +109,10 @@ def main() -> None:
     for name, r in data["variants"].items():
         err = r.get("periodicity_error")
         lv, fr = r.get("metrics", {}).get("LV", {}), r.get("fr", {})
-        lines.append(f"| {name} | {r['state']} | {r['seconds']:.0f} | {r.get('cycles', '')} | "
-                     f"{'' if err is None else f'{err:.1e}'} | {_pm(lv.get('edv_ml'), 2)} | {_pm(lv.get('sv_ml'), 2)} | "
-                     f"{_pm(lv.get('ef'), 4)} | {_pm(lv.get('sw_j'), 4)} | {_pm(lv.get('p_peak_mmhg'), 1)} | "
-                     f"{_pm(fr.get('sv_ml'), 3)} | {_pm(fr.get('sw_j'), 3)} |")  # fmt: skip
+        cells = [name, r["state"], f"{r['seconds']:.0f}", str(r.get("cycles", "")), "" if err is None else f"{err:.1e}",
+                 _pm(lv.get("edv_ml"), 2), _pm(lv.get("sv_ml"), 2), _pm(lv.get("ef"), 4), _pm(lv.get("sw_j"), 4),
+                 _pm(lv.get("p_peak_mmhg"), 1), _pm(fr.get("sv_ml"), 3), _pm(fr.get("sw_j"), 3)]
+        lines.append("| " + " | ".join(cells) + " |")
     lines += ["", "| finding | verdict | rests on | paper's table |", "|---|---|---|---|"]
     for i, f in enumerate(data["findings"]):
         p = (data["findings_paper"] or [None] * len(data["findings"]))[i]

@@ -91,11 +91,18 @@ def _activation_series(study: Study, values: dict) -> dict[str, list[Variant]]:
     return {k: sorted(s, key=lambda v: v.traits.activation) for k, s in series.items()}
 
 
+def _u(unc: dict, name: str, metric: str) -> float:
+    """The error bar of one value: its uncertainty, 0 (no bar) where unknown."""
+    u = unc.get(name, {}).get(metric)
+    return 0.0 if u is None else u
+
+
 _LINESTYLES = ("-", "--", ":", "-.", (0, (5, 1)), (0, (3, 1, 1, 1)))
 
 
-def plot_metrics_vs_activation(study: Study, values: dict, path: Path) -> Path | None:
-    """LV SV, SW, EF and peak pressure against patch activation, one line per series; references as lines."""
+def plot_metrics_vs_activation(study: Study, values: dict, path: Path, unc: dict | None = None) -> Path | None:
+    """LV SV, SW, EF and peak pressure against patch activation, one line per series; references as lines.
+    ``unc`` (name -> metric -> u, None where unknown): error bars of +-u, and a band for the references."""
     series = _activation_series(study, values)
     if not series:
         return None
@@ -104,11 +111,14 @@ def plot_metrics_vs_activation(study: Study, values: dict, path: Path) -> Path |
     refs = [n for n, v in study.variants.items() if v.traits.patch is None and n in values]
     for ax, m in zip(axes.ravel(), FR_METRICS, strict=True):
         for i, (label, s) in enumerate(series.items()):
-            ax.plot([100 * v.traits.activation for v in s], [values[v.name][m] for v in s], "o",
-                    ls=_LINESTYLES[i % len(_LINESTYLES)], label=label)  # fmt: skip
+            yerr = None if unc is None else [_u(unc, v.name, m) for v in s]
+            ax.errorbar([100 * v.traits.activation for v in s], [values[v.name][m] for v in s], yerr=yerr, fmt="o",
+                        ls=_LINESTYLES[i % len(_LINESTYLES)], capsize=2, label=label)  # fmt: skip
         for j, n in enumerate(refs):
-            ax.axhline(values[n][m], color=("black", "0.4", "0.7")[min(j, 2)], lw=1, ls=(":" if j else "-"),
-                       label=study.variants[n].label)  # fmt: skip
+            colour = ("black", "0.4", "0.7")[min(j, 2)]
+            ax.axhline(values[n][m], color=colour, lw=1, ls=(":" if j else "-"), label=study.variants[n].label)
+            if unc is not None and _u(unc, n, m) > 0:
+                ax.axhspan(values[n][m] - _u(unc, n, m), values[n][m] + _u(unc, n, m), color=colour, alpha=0.1)
         ax.set_xlabel("patch activation [% of healthy]")
         ax.set_ylabel(f"LV {LABELS[m]}" + (f" [{UNITS[m]}]" if UNITS[m] else ""))
         ax.grid(alpha=0.3)

@@ -216,7 +216,8 @@ def build_report(out: str | Path, mesh_file: str | Path | None = None) -> Path:
         "paper": None if findings_paper is None else [f.as_dict() for f in findings_paper],
     })  # fmt: skip
     pv = plot_pv_groups(study, results, fig_dir)
-    act = plot_metrics_vs_activation(study, values, fig_dir / "metrics_vs_activation.png")
+    act = plot_metrics_vs_activation(study, values, fig_dir / "metrics_vs_activation.png",
+                                     model_uncertainties(results, mesh, "LV"))  # fmt: skip
     rec = plot_recovery_vs_activation(study, values, fig_dir / "recovery_vs_activation.png", paper or None)
     try:
         stretch, notes = render_fiber_stretch(study, results, fig_dir)
@@ -254,7 +255,8 @@ def build_report(out: str | Path, mesh_file: str | Path | None = None) -> Path:
         "<h2>Pressure-volume loops</h2>",
         *[_img(p, out, study.groups.get(g, g)) for g, p in pv.items()],
         "<h2>Function and recovery against activation</h2>",
-        _img(act, out, "LV metrics against patch activation"),
+        _img(act, out, "LV metrics against patch activation (error bars: the numerical uncertainty u, none where "
+                       "unknown)"),
         _img(rec, out, "fractional recovery against patch activation (this model; the paper's Table 3)"),
         f"<h2>Fiber stretch at t = {study.fiber_stretch_time:g} T</h2>",
         *[_img(p, out, study.variants[n].label) for n, p in stretch.items()],
