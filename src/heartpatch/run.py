@@ -448,7 +448,9 @@ class RunResult:
 
 
 def collect(run: RunState) -> RunResult:
-    """The traces of the run and the summary of its last cycle: SPEC 9 metrics, periodicity, cost, provenance."""
+    """The traces of the run and the summary of its last cycle: SPEC 9 metrics, those of the cycle before
+    (``metrics_previous_cycle``, None with one cycle) and their change (``uncertainty``,
+    :func:`heartpatch.metrics.uncertainty_record`), periodicity, cost, provenance."""
     hbc, r = run.cfg.heartbeat, run.heartbeat.result
     traces = heartbeat_traces(run.heartbeat)
     i0 = r.cycle_start_index[-1]

@@ -2,7 +2,8 @@
 
 A run (``heartpatch run``, a study variant, the 0D ``heartpatch circulation``, a calibration check) leaves::
 
-    metrics.json          the last cycle's metrics (SPEC 9) per ventricle, with the run's statistics and provenance
+    metrics.json          the last cycle's metrics (SPEC 9) per ventricle, the previous cycle's and their change
+                          (``uncertainty``), with the run's statistics and provenance
     traces.csv            every step: t [s], pressures [mmHg], volumes [mL], flows [mL/s], alpha [kPa]
     pv_loops.png          LV and RV pressure-volume loops of the last cycle (:func:`plot_pv_loops`)
     checkpoint.npz        the state at the end of the last finished cycle (resume, restart)

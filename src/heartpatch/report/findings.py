@@ -6,6 +6,10 @@ The findings (:func:`check_findings`) compare *pump function* - LV stroke volume
 by what they are (:class:`heartpatch.study.VariantTraits`: patch kind, activation, fibers, stiffness, morphology),
 not by name, so they apply to any study that contains the comparisons; a finding without a comparison in the
 study is "not checked". Nothing is tuned to make them hold.
+
+Each comparison is a :class:`~heartpatch.report.uncertainty.Comparison` of two values with their numerical
+uncertainties; a finding holds, does not hold or is not resolved by
+:func:`~heartpatch.report.uncertainty.verdict`, with the difference it rests on (``Finding.margin``).
 """
 
 from __future__ import annotations
