@@ -18,6 +18,7 @@ from heartpatch.report import (
     check_findings,
     collect_results,
     fractional_recoveries,
+    margin_text,
     paper_values,
 )
 from heartpatch.study import RECORD, VARIANTS_DIR, load_study, parse_study, variant_run, write_study_json
@@ -104,6 +105,73 @@ def test_each_finding_can_fail(paper, key):
     assert all(f.holds for k, f in findings.items() if k != key), {k: f.detail for k, f in findings.items() if not f.holds}
 
 
+# ----------------------------------------------------------------------------------------------------------
+# verdicts against the numerical uncertainty: holds / does not hold / not resolved
+# ----------------------------------------------------------------------------------------------------------
+U_SMALL = {"sv_ml": 0.002, "sw_j": 0.0125 * 0.002, "edv_ml": 0.002, "esv_ml": 0.002, "ef": 1e-5, "p_peak_mmhg": 0.004}
+"""Uncertainties below every difference of the synthetic heart and of its breakers."""
+BROKEN = {"fibrotic_pumps_less": "thinned_fibrotic", "monotone_in_activation": "active_30",
+          "fiber_order": "longitudinal", "alignment_benefit_grows": "aligned_80",
+          "softer_helps_stiffer_hurts": "stiffer", "transmural_beats_surface": "soft_surface",
+          "surface_restricts_filling": "thin_soft_surface", "surface_better_thinned": "active_thin_surface"}
+"""The variant whose one wrong number each breaker sets."""
+
+
+def _unc(values, **override):
+    """U_SMALL for every variant; ``name=factor`` scales one variant's uncertainties (None: unknown)."""
+    out = {n: dict(U_SMALL) for n in values}
+    for n, f in override.items():
+        out[n] = {k: None if f is None else f * u for k, u in U_SMALL.items()}
+    return out
+
+
+@pytest.mark.parametrize("key", [k for k, *_ in FINDINGS])
+def test_each_finding_holds_fails_or_is_not_resolved_against_its_uncertainty(paper, key):
+    """Each finding rule can come out each way: it holds when its differences exceed their uncertainty, does not
+    hold when one goes the wrong way by more than it, and is not resolved when that wrong way is within it."""
+    good = synthetic_values(paper)
+    bad = BREAKERS[key](good)
+    by = lambda values, unc: {f.key: f for f in check_findings(paper, values, unc)}  # noqa: E731
+    holds = by(good, _unc(good))[key]
+    assert holds.verdict == "holds" and holds.holds is True, holds.detail
+    assert holds.margin["difference"] > holds.margin["uncertainty"] > 0
+    fails = by(bad, _unc(bad))[key]
+    assert fails.verdict == "does not hold" and fails.holds is False, fails.detail
+    assert fails.margin["difference"] < -fails.margin["uncertainty"] < 0
+    assert paper.variants[BROKEN[key]].label in fails.margin["comparison"]
+    # the same wrong number, but the variant it belongs to is 2500 times less certain: within its uncertainty
+    open_ = by(bad, _unc(bad, **{BROKEN[key]: 2500.0}))[key]
+    assert open_.verdict == "not resolved" and open_.holds is None, open_.detail
+    assert abs(open_.margin["difference"]) <= open_.margin["uncertainty"]
+    assert paper.variants[BROKEN[key]].label in open_.margin["comparison"]
+    assert open_.signs_agree is False  # the signs alone would have said "does not hold"
+    # an unknown uncertainty cannot resolve anything
+    unknown = by(good, _unc(good, **{BROKEN[key]: None}))[key]
+    assert unknown.verdict == "not resolved" and "uncertainty unknown" in margin_text(unknown)
+    assert unknown.signs_agree is True
+
+
+def test_the_margin_is_the_weakest_difference_and_is_reported_in_numbers(paper):
+    """'holds' rests on the difference nearest to its uncertainty; its numbers are in the margin text."""
+    values = synthetic_values(paper)
+    f = {f.key: f for f in check_findings(paper, values, _unc(values))}["softer_helps_stiffer_hurts"]
+    # softer vs basic and basic vs stiffer differ by 0.08 mL SV (u 0.004) and 0.001 J SW (u 5e-5): SV decides
+    # (ratio 20 for both; the SV difference is the smaller relative to its values)
+    assert f.margin["metric"] in ("sv_ml", "sw_j")
+    assert f.margin["difference"] == pytest.approx(0.08 if f.margin["metric"] == "sv_ml" else 0.001, rel=1e-6)
+    assert f.margin["uncertainty"] == pytest.approx(2 * U_SMALL[f.margin["metric"]])
+    assert "difference +" in margin_text(f) and "uncertainty" in margin_text(f)
+    assert "± 0.002" in f.detail
+
+
+def test_paper_table_is_taken_as_exact(paper):
+    """Without uncertainties the values are exact: the margin says so and the verdicts are the sign checks."""
+    for f in check_findings(paper, paper_values(paper)):
+        assert f.verdict in ("holds", "does not hold") and f.margin["uncertainty"] == 0.0
+        assert f.holds is f.signs_agree
+        assert "exact values" in margin_text(f)
+
+
 def test_findings_on_the_papers_own_table(paper):
     """The checker applied to Table 3: every finding holds except 'surface patches restrict filling', because
     the Soft Surface EDV derived from the table (SV / EF = 56.80 / 0.2606 = 218.0 mL) exceeds the Fibrotic one
@@ -176,6 +244,8 @@ infarct.kappa = 5.0
 LV = {"healthy": (180.0, 120.0, 110.0), "fibrotic": (185.0, 133.0, 100.0), "basic": (184.0, 131.0, 101.0),
       "active_50": (183.0, 126.0, 104.0), "surface": (181.0, 131.0, 98.0)}  # fmt: skip
 """Synthetic (EDV mL, ESV mL, peak mmHg) of the LV."""
+SURFACE_PREVIOUS = (181.3, 131.1, 98.5)
+"""The loop of the cycles before the last of 'surface': its uncertainties are 0.3, 0.1, 0.2 mL, 0.5 mmHg."""
 
 
 def _loop(edv, esv, peak, n=200):
@@ -184,20 +254,53 @@ def _loop(edv, esv, peak, n=200):
     return 0.5 * (edv + esv) + 0.5 * (edv - esv) * np.cos(th), 0.5 * peak * (1.0 + np.sin(th))
 
 
-def _write_variant(out, v, lv):
+def _cycles(loops, n=200):
+    """Traces (solver units) of consecutive cycles of length 1 s, one (EDV, ESV, peak) loop each, with valve flows:
+    filling (V rising, low p) through the inflow valve, ejection (V falling, high p) through the outflow valve."""
+    th = np.linspace(0.0, 2.0 * np.pi, n)
+    parts = {k: [] for k in ("t", "p_LV", "V_LV", "q_mv", "q_av")}
+    for k, (edv, esv, peak) in enumerate(loops):
+        V, p = _loop(edv, esv, peak, n)
+        sl = slice(0 if k == 0 else 1, None)  # a cycle's first sample ends the one before
+        rate = 0.5 * (edv - esv) * np.sin(th) * ML_TO_MM3  # -dV/dtheta
+        for key, x in (("t", k + th / (2.0 * np.pi)), ("p_LV", p * MMHG_TO_KPA), ("V_LV", V * ML_TO_MM3),
+                       ("q_mv", np.maximum(-rate, 0.0)), ("q_av", np.maximum(rate, 0.0))):
+            parts[key].append(x[sl])
+    tr = {k: np.concatenate(v) for k, v in parts.items()}
+    tr.update(p_RV=0.3 * tr["p_LV"], V_RV=0.8 * tr["V_LV"], q_tv=tr["q_mv"], q_pv=tr["q_av"])
+    return tr
+
+
+def _lv_metrics(edv, esv, peak):
+    sw = np.pi / 4 * (edv - esv) * peak * 0.133322 * 1e-3  # mL mmHg -> J
+    return {"edv_ml": edv, "esv_ml": esv, "sv_ml": edv - esv, "ef": (edv - esv) / edv, "sw_j": sw, "p_peak_mmhg": peak}
+
+
+U_STORED = {"edv_ml": 0.2, "esv_ml": 0.15, "sv_ml": 0.1, "ef": 5e-4, "sw_j": 2e-3, "p_peak_mmhg": 0.3}
+"""The LV uncertainty written to metrics.json of the synthetic variants that store one (RV: half of it)."""
+
+
+def _write_variant(out, v, lv, uncertainty="stored", previous=None, cycles=3):
+    """A finished variant: its last cycle's metrics (analytic, from ``lv`` = (EDV, ESV, peak)), traces of
+    ``cycles`` cycles (the earlier ones the loop ``previous``, default the same) and the uncertainty:
+    "stored" (:data:`U_STORED` in metrics.json, as runs write it now), "traces" (none stored: a result of an
+    older version, recomputed from traces.csv), or a dict of LV uncertainties to store."""
     rd = variant_run(out, v.name)
     rd.create()
-    edv, esv, peak = lv
-    V, p = _loop(edv, esv, peak)
-    sw = np.pi / 4 * (edv - esv) * peak * 0.133322 * 1e-3  # mL mmHg -> J
-    lvm = {"edv_ml": edv, "esv_ml": esv, "sv_ml": edv - esv, "ef": (edv - esv) / edv, "sw_j": sw, "p_peak_mmhg": peak}
-    rvm = {k: 0.5 * x for k, x in lvm.items()}
-    summary = {"name": v.name, "metrics": {"LV": lvm, "RV": rvm}, "cycles": 3, "periodicity_errors": [0.1, 0.01, 5e-4],
-               "periodic": True, "seconds_per_cycle": [10.0, 9.0, 9.5], "steps_last_cycle": len(V) - 1, "dofs": 2007,
+    lvm = _lv_metrics(*lv)
+    rvm = {**{k: 0.8 * lvm[k] for k in ("edv_ml", "esv_ml", "sv_ml")}, "ef": lvm["ef"], "sw_j": 0.24 * lvm["sw_j"],
+           "p_peak_mmhg": 0.3 * lvm["p_peak_mmhg"]}  # the RV of the traces: 0.8 V_LV, 0.3 p_LV
+    n = 200
+    tr = _cycles([previous or lv] * (cycles - 1) + [lv], n)
+    summary = {"name": v.name, "metrics": {"LV": lvm, "RV": rvm}, "cycles": cycles,
+               "periodicity_errors": [0.1, 0.01, 5e-4][-cycles:], "periodic": True,
+               "seconds_per_cycle": [10.0, 9.0, 9.5][-cycles:], "steps_last_cycle": n - 1, "dofs": 2007,
                "provenance": {"heartpatch_version": "0.1.0", "mesh_hash": "abc123", "mpi_size": 1}}  # fmt: skip
+    if uncertainty != "traces":
+        u = U_STORED if uncertainty == "stored" else uncertainty
+        summary["uncertainty"] = {"method": "test", "LV": dict(u), "RV": {k: 0.5 * x for k, x in u.items()}}
     rd.write_metrics(summary)
-    p, V = p * MMHG_TO_KPA, V * ML_TO_MM3  # the run directory holds traces in solver units
-    rd.write_traces({"t": np.linspace(0.0, 1.0, len(V)), "p_LV": p, "V_LV": V, "p_RV": 0.3 * p, "V_RV": 0.8 * V})
+    rd.write_traces(tr)  # the run directory holds traces in solver units
     _write_snapshot(rd.snapshot(2, 0.2), v.traits.patch is not None)
     (rd.path / RECORD).write_text(json.dumps({"name": v.name, "hash": v.hash, "case_hash": v.case_hash,
                                         "wall_seconds": 42.0}))  # fmt: skip
@@ -221,7 +324,10 @@ def results_dir(tmp_path):
     study = parse_study(__import__("tomllib").loads(STUDY), source="synthetic.toml", root=tmp_path, text=STUDY)
     out = tmp_path / "res"
     write_study_json(study, out)
-    lv = {n: _write_variant(out, study.variants[n], LV[n]) for n in LV}
+    # 'surface' is a result of an older version: no stored uncertainty, the previous cycle in traces.csv
+    lv = {n: _write_variant(out, study.variants[n], LV[n]) for n in LV if n != "surface"}
+    lv["surface"] = _write_variant(out, study.variants["surface"], LV["surface"], "traces",
+                                   previous=SURFACE_PREVIOUS)  # fmt: skip
     # a failed variant and a half-written one (no record) that must both be shown as not done
     half = variant_run(out, "half")
     half.path.mkdir()
@@ -282,6 +388,148 @@ def test_report_rebuild_from_results(results_dir):
     assert res.exit_code == 0, res.output
     assert "holds" in res.output
     assert {p: p.stat().st_mtime_ns for p in (out / VARIANTS_DIR).rglob("*")} == before
+
+
+def test_every_metric_is_kept_with_its_uncertainty(results_dir):
+    """metrics.csv: LV and RV metrics and the LV FR of each metric, each with u; stored uncertainties are used,
+    an older result's are recomputed from its traces (the change from the previous cycle)."""
+    out, study, lv = results_dir
+    build_report(out)
+    with open(out / "metrics.csv") as fh:
+        rows = {r["variant"]: r for r in csv.DictReader(fh)}
+    for c in ("lv", "rv"):
+        for k in ("edv_ml", "esv_ml", "sv_ml", "ef", "sw_j", "p_peak_mmhg"):
+            assert rows["basic"][f"{c}_{k}"] != "" and rows["basic"][f"u_{c}_{k}"] != ""
+    for k in ("edv_ml", "esv_ml", "sv_ml", "ef", "sw_j", "p_peak_mmhg"):
+        assert f"fr_{k}" in rows["basic"] and f"u_fr_{k}" in rows["basic"]
+    assert float(rows["basic"]["u_lv_sv_ml"]) == pytest.approx(U_STORED["sv_ml"])
+    assert float(rows["basic"]["u_rv_edv_ml"]) == pytest.approx(0.5 * U_STORED["edv_ml"])
+    assert rows["basic"]["uncertainty"] == "last-cycle change"
+    # 'surface': the previous cycles' loop was (181.3, 131.1, 98.5) against the last (181, 131, 98)
+    surf = rows["surface"]
+    assert surf["uncertainty"] == "last-cycle change (from traces.csv)"
+    # (to the valve timing of the 200-sample loop: ED and ES are taken at the first sample past valve closure)
+    assert float(surf["u_lv_edv_ml"]) == pytest.approx(0.3, abs=1e-2)
+    assert float(surf["u_lv_esv_ml"]) == pytest.approx(0.1, abs=1e-2)
+    assert float(surf["u_lv_sv_ml"]) == pytest.approx(0.2, abs=1e-2)
+    assert float(surf["u_lv_p_peak_mmhg"]) == pytest.approx(0.5, abs=2e-3)
+    assert float(surf["u_rv_edv_ml"]) == pytest.approx(0.8 * 0.3, abs=1e-2)
+    # FR uncertainty of 'surface' by first-order propagation from its u, the fibrotic and the healthy u
+    sv = {n: lv[n]["sv_ml"] for n in lv}
+    fr = (sv["surface"] - sv["fibrotic"]) / (sv["healthy"] - sv["fibrotic"])
+    u = (float(surf["u_lv_sv_ml"]) + abs(fr - 1) * U_STORED["sv_ml"] + abs(fr) * U_STORED["sv_ml"]) / abs(
+        sv["healthy"] - sv["fibrotic"])  # fmt: skip
+    assert float(surf["u_fr_sv_ml"]) == pytest.approx(u, rel=1e-6)
+    assert surf["mesh_uncertainty"] == "mesh error not estimated"
+    text = (out / "report.html").read_text()
+    assert "mesh error not estimated" in text and "rests on" in text and "± 0.1" in text
+    fj = json.loads((out / "findings.json").read_text())
+    assert fj["uncertainty"]["mesh"] == "mesh error not estimated"
+    assert "exact" in fj["uncertainty"]["paper"]
+
+
+def test_findings_recomputed_from_the_written_record_agree(results_dir, tmp_path):
+    """The record alone (metrics.csv, or the JSON record of benchmarks/study.py) gives the findings.json
+    verdicts and margins again."""
+    from heartpatch.report import record_values
+    from heartpatch.report.record import findings_from_record, study_record
+
+    out, study, _ = results_dir
+    _write_variant(out, study.variants["active_50"], LV["active_50"], {**U_STORED, "sv_ml": 4.0})  # unresolved
+    build_report(out)
+    written = json.loads((out / "findings.json").read_text())["model"]
+    verdicts = {f["key"]: f["verdict"] for f in written}
+    assert verdicts["monotone_in_activation"] == "not resolved" and verdicts["fibrotic_pumps_less"] == "holds"
+    with open(out / "metrics.csv") as fh:
+        again = check_findings(study, *record_values(list(csv.DictReader(fh))))
+    assert {f.key: f.verdict for f in again} == verdicts
+    for f, w in zip(again, written, strict=True):
+        assert (f.margin is None) == (w["margin"] is None)
+        if f.margin:
+            assert f.margin["comparison"] == w["margin"]["comparison"]
+            assert f.margin["difference"] == pytest.approx(w["margin"]["difference"], rel=1e-6)
+            assert f.margin["uncertainty"] == pytest.approx(w["margin"]["uncertainty"], rel=1e-6)
+    record = json.loads(json.dumps(study_record(out)))  # as stored in benchmarks/results
+    assert [f["verdict"] for f in record["findings"]] == [verdicts[k] for k in verdicts]
+    assert {f.key: f.verdict for f in findings_from_record(study, record)} == verdicts
+    basic = record["variants"]["basic"]
+    assert set(basic["metrics"]) == {"LV", "RV"} and basic["metrics"]["RV"]["sv_ml"]["uncertainty"] is not None
+    assert basic["fr"]["sv_ml"]["uncertainty"] is not None and basic["periodicity_error"] == 5e-4
+    assert record["variants"]["half"]["state"] == "failed"
+
+
+def test_a_single_cycle_leaves_the_uncertainty_unknown_and_the_finding_not_resolved(results_dir):
+    from typer.testing import CliRunner
+
+    from heartpatch.cli import app
+
+    out, study, _ = results_dir
+    _write_variant(out, study.variants["active_50"], LV["active_50"], "traces", cycles=1)
+    res = CliRunner().invoke(app, ["report", str(out)])
+    assert res.exit_code == 0, res.output
+    by = {f["key"]: f for f in json.loads((out / "findings.json").read_text())["model"]}
+    assert by["monotone_in_activation"]["verdict"] == "not resolved"
+    assert "uncertainty unknown" in by["monotone_in_activation"]["margin_text"]
+    assert by["fibrotic_pumps_less"]["verdict"] == "holds"
+    with open(out / "metrics.csv") as fh:
+        row = next(r for r in csv.DictReader(fh) if r["variant"] == "active_50")
+    assert row["u_lv_sv_ml"] == "" and row["uncertainty"].startswith("unknown: 1 cycle")
+    text = " ".join(res.output.split())  # the console wraps lines
+    assert "not resolved" in text and "rests on" in text and "uncertainty unknown" in text
+    assert "mesh error not estimated" in text
+
+
+def test_a_mesh_uncertainty_table_adds_to_the_periodicity_part(results_dir):
+    from typer.testing import CliRunner
+
+    from heartpatch.cli import app
+
+    out, study, _ = results_dir
+    table = {"source": "convergence study conv/ (coarse, default, fine)", "default": {"LV": {"sv_ml": 0.5}},
+             "variants": {"basic": {"LV": {"sv_ml": 1.5}}}}  # fmt: skip
+    (out / "mesh_uncertainty.json").write_text(json.dumps(table))
+    build_report(out)
+    with open(out / "metrics.csv") as fh:
+        rows = {r["variant"]: r for r in csv.DictReader(fh)}
+    assert float(rows["healthy"]["u_lv_sv_ml"]) == pytest.approx(U_STORED["sv_ml"] + 0.5)
+    assert float(rows["basic"]["u_lv_sv_ml"]) == pytest.approx(U_STORED["sv_ml"] + 1.5)
+    assert float(rows["healthy"]["u_lv_edv_ml"]) == pytest.approx(U_STORED["edv_ml"])  # no mesh entry
+    assert rows["healthy"]["mesh_uncertainty"] == table["source"]
+    assert table["source"] in (out / "report.html").read_text()
+    # basic vs active_50: SV 53 -> 57 mL, u = 1.6 + 0.6: still resolved
+    by = {f["key"]: f for f in json.loads((out / "findings.json").read_text())["model"]}
+    assert by["monotone_in_activation"]["verdict"] == "holds"
+    assert by["monotone_in_activation"]["margin"]["uncertainty"] == pytest.approx(2.2)
+    (out / "mesh_uncertainty.json").write_text(json.dumps({"source": "x", "default": {"LV": {"sv": 0.5}}}))
+    res = CliRunner().invoke(app, ["report", str(out)])
+    assert res.exit_code != 0 and "unknown metric" in str(res.exception)
+    res = CliRunner().invoke(app, ["report", str(out), "--mesh-uncertainty", str(out / "nowhere.json")])
+    assert res.exit_code != 0 and "no such file" in str(res.exception)
+
+
+def test_the_benchmark_record_keeps_every_metric(results_dir):
+    """benchmarks/study.py: the record of a finished study has every metric with its uncertainty and the
+    verdicts, next to the timings."""
+    import importlib.util
+    import pathlib
+
+    out, study, _ = results_dir
+    (out / "run.json").write_text(json.dumps({
+        "study": study.name, "preset": None, "jobs": 2, "wall_seconds": 100.0,
+        "variants": {n: {"state": "done", "seconds": 10.0} for n in LV}}))  # fmt: skip
+    path = pathlib.Path(__file__).resolve().parent.parent / "benchmarks" / "study.py"
+    spec = importlib.util.spec_from_file_location("benchmark_study", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    data = mod.summarise(out)
+    row = data["variants"]["surface"]
+    assert row["lv_sv_ml"] == pytest.approx(50.0)
+    for c in ("LV", "RV"):
+        assert set(row["metrics"][c]) == {"edv_ml", "esv_ml", "sv_ml", "ef", "sw_j", "p_peak_mmhg"}
+    assert row["metrics"]["LV"]["edv_ml"]["uncertainty"] == pytest.approx(0.3, abs=1e-2)
+    assert row["fr"]["sv_ml"]["value"] is not None
+    assert [f["key"] for f in data["findings"]] == [k for k, *_ in FINDINGS]
+    assert data["uncertainty"]["mesh"] == "mesh error not estimated"
 
 
 def test_fiber_stretch_uses_the_last_cycle_and_notes_a_missing_snapshot(results_dir):
