@@ -59,8 +59,9 @@ def build_geometry(cfg: GeometryConfig, comm=MPI.COMM_WORLD, cache_dir=None):
     if cfg.kind == "file":
         return load_mesh(cfg.path, markers=cfg.markers, comm=comm)
     cls = PARAMETER_CLASSES[cfg.kind]
-    reject_unknown_names("geometry.parameters", cfg.parameters, [f.name for f in dataclasses.fields(cls)],
-                         f"{cfg.kind} parameter")  # fmt: skip
+    reject_unknown_names(
+        "geometry.parameters", cfg.parameters, [f.name for f in dataclasses.fields(cls)], f"{cfg.kind} parameter"
+    )
     params = cls(**cfg.parameters)
     builder = biv_ellipsoid if cfg.kind == "biv" else lv_ellipsoid
     return builder(params, resolution=cfg.resolution, comm=comm, cache_dir=cache_dir)
@@ -116,9 +117,18 @@ def passive_law(cfg: MaterialConfig, linear_field=1.0, ff_field=None):
     """
     if cfg.law == "nordsletten2021":
         law = constitutive.Nordsletten2021(
-            b1=cfg.b1, b2=cfg.b2, b_ff=cfg.b_ff, b_ss=cfg.b_ss, b_nn=cfg.b_nn, b_fs=cfg.b_fs, b_fn=cfg.b_fn,
-            b_sn=cfg.b_sn, a=cfg.a, K1=cfg.K1, K2=cfg.K2,
-        )  # fmt: skip
+            b1=cfg.b1,
+            b2=cfg.b2,
+            b_ff=cfg.b_ff,
+            b_ss=cfg.b_ss,
+            b_nn=cfg.b_nn,
+            b_fs=cfg.b_fs,
+            b_fn=cfg.b_fn,
+            b_sn=cfg.b_sn,
+            a=cfg.a,
+            K1=cfg.K1,
+            K2=cfg.K2,
+        )
         law = law.scaled(linear=linear_field, exponential=cfg.exponential_scale)
         if ff_field is not None:
             law = dataclasses.replace(law, b_ff=law.b_ff * ff_field)
@@ -289,10 +299,14 @@ def build_heart(
     scales = {}
     if klotz_multipliers:
         if mat.law != "nordsletten2021" or tissue is not None:
-            raise ConfigError(f"the Klotz calibration fits the healthy heart with the paper's law: material.law must "
-                              f"be 'nordsletten2021' (got '{mat.law}') and no [infarct] (SPEC 8)")  # fmt: skip
-        scales = {c: fem.Constant(mesh, float(v)) for c, v in
-                  (("LV", mat.linear_scale), ("RV", mat.rv_scale), ("exponential", mat.exponential_scale))}  # fmt: skip
+            raise ConfigError(
+                f"the Klotz calibration fits the healthy heart with the paper's law: material.law must "
+                f"be 'nordsletten2021' (got '{mat.law}') and no [infarct] (SPEC 8)"
+            )
+        scales = {
+            c: fem.Constant(mesh, float(v))
+            for c, v in (("LV", mat.linear_scale), ("RV", mat.rv_scale), ("exponential", mat.exponential_scale))
+        }
         region = {"LV": 1.0 - chi_rv, "RV": chi_rv}
         unit = passive_law(mat.model_copy(update={"exponential_scale": 1.0}), 1.0)  # Table-2 values, unscaled
 
@@ -313,9 +327,7 @@ def build_heart(
         return material.S(F, e_f, e_s, e_n)
 
     num: NumericsConfig = case.numerics
-    mech = CardiacMechanics(
-        geo, stress, degree=num.degree, quadrature_degree=num.quadrature_degree, dynamics=dynamics
-    )
+    mech = CardiacMechanics(geo, stress, degree=num.degree, quadrature_degree=num.quadrature_degree, dynamics=dynamics)
     options = NewtonOptions(
         rtol=num.rtol,
         atol=num.atol,

@@ -238,8 +238,14 @@ def cycle_metrics(traces: dict, sl: slice) -> dict:
     outflow = {"LV": "q_av", "RV": "q_pv"}
     out = {}
     for c in ("LV", "RV"):
-        m = ventricle_metrics(t, np.asarray(traces[f"p_{c}"])[sl], np.asarray(traces[f"V_{c}"])[sl],
-                              np.asarray(traces[inflow[c]])[sl], np.asarray(traces[outflow[c]])[sl], "valves")  # fmt: skip
+        m = ventricle_metrics(
+            t,
+            np.asarray(traces[f"p_{c}"])[sl],
+            np.asarray(traces[f"V_{c}"])[sl],
+            np.asarray(traces[inflow[c]])[sl],
+            np.asarray(traces[outflow[c]])[sl],
+            "valves",
+        )
         out[c] = m.as_dict()
     return out
 

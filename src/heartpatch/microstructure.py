@@ -185,20 +185,48 @@ def rotation_to_quaternion(R: np.ndarray) -> np.ndarray:
         Rm = R[m]
         if b == 0:
             s = 2.0 * np.sqrt(np.maximum(1.0 + trace[m], 0.0))
-            q[m] = np.stack([0.25 * s, (Rm[:, 2, 1] - Rm[:, 1, 2]) / s, (Rm[:, 0, 2] - Rm[:, 2, 0]) / s,
-                             (Rm[:, 1, 0] - Rm[:, 0, 1]) / s], axis=1)  # fmt: skip
+            q[m] = np.stack(
+                [
+                    0.25 * s,
+                    (Rm[:, 2, 1] - Rm[:, 1, 2]) / s,
+                    (Rm[:, 0, 2] - Rm[:, 2, 0]) / s,
+                    (Rm[:, 1, 0] - Rm[:, 0, 1]) / s,
+                ],
+                axis=1,
+            )
         elif b == 1:
             s = 2.0 * np.sqrt(np.maximum(1.0 + r00[m] - r11[m] - r22[m], 0.0))
-            q[m] = np.stack([(Rm[:, 2, 1] - Rm[:, 1, 2]) / s, 0.25 * s, (Rm[:, 0, 1] + Rm[:, 1, 0]) / s,
-                             (Rm[:, 0, 2] + Rm[:, 2, 0]) / s], axis=1)  # fmt: skip
+            q[m] = np.stack(
+                [
+                    (Rm[:, 2, 1] - Rm[:, 1, 2]) / s,
+                    0.25 * s,
+                    (Rm[:, 0, 1] + Rm[:, 1, 0]) / s,
+                    (Rm[:, 0, 2] + Rm[:, 2, 0]) / s,
+                ],
+                axis=1,
+            )
         elif b == 2:
             s = 2.0 * np.sqrt(np.maximum(1.0 - r00[m] + r11[m] - r22[m], 0.0))
-            q[m] = np.stack([(Rm[:, 0, 2] - Rm[:, 2, 0]) / s, (Rm[:, 0, 1] + Rm[:, 1, 0]) / s, 0.25 * s,
-                             (Rm[:, 1, 2] + Rm[:, 2, 1]) / s], axis=1)  # fmt: skip
+            q[m] = np.stack(
+                [
+                    (Rm[:, 0, 2] - Rm[:, 2, 0]) / s,
+                    (Rm[:, 0, 1] + Rm[:, 1, 0]) / s,
+                    0.25 * s,
+                    (Rm[:, 1, 2] + Rm[:, 2, 1]) / s,
+                ],
+                axis=1,
+            )
         else:
             s = 2.0 * np.sqrt(np.maximum(1.0 - r00[m] - r11[m] + r22[m], 0.0))
-            q[m] = np.stack([(Rm[:, 1, 0] - Rm[:, 0, 1]) / s, (Rm[:, 0, 2] + Rm[:, 2, 0]) / s,
-                             (Rm[:, 1, 2] + Rm[:, 2, 1]) / s, 0.25 * s], axis=1)  # fmt: skip
+            q[m] = np.stack(
+                [
+                    (Rm[:, 1, 0] - Rm[:, 0, 1]) / s,
+                    (Rm[:, 0, 2] + Rm[:, 2, 0]) / s,
+                    (Rm[:, 1, 2] + Rm[:, 2, 1]) / s,
+                    0.25 * s,
+                ],
+                axis=1,
+            )
     return _normalize(q)
 
 
@@ -302,10 +330,16 @@ def ldrb_frames(p: PointPotentials, angles: FiberAngles) -> dict[str, np.ndarray
     F = orient(Q, np.radians(alpha), np.radians(beta))
     e_f, e_s = F[:, :, 0], F[:, :, 2]
     return {
-        "e_c": Q[:, :, 0], "e_l": Q[:, :, 1], "e_t": e_t,
-        "e_f": e_f, "e_s": e_s, "e_n": np.cross(e_f, e_s),
-        "alpha": alpha, "beta": beta, "d": d,
-    }  # fmt: skip
+        "e_c": Q[:, :, 0],
+        "e_l": Q[:, :, 1],
+        "e_t": e_t,
+        "e_f": e_f,
+        "e_s": e_s,
+        "e_n": np.cross(e_f, e_s),
+        "alpha": alpha,
+        "beta": beta,
+        "d": d,
+    }
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -440,10 +474,16 @@ def laplace_coordinates(
         obj.destroy()
     W = dolfinx.fem.functionspace(mesh, ("Lagrange", 1, (3,)))
     return LaplaceCoordinates(
-        psi=psi, phi_epi=phi_epi, phi_lv=phi_lv, phi_rv=phi_rv,
-        grad_psi=recovered_gradient(psi, W), grad_epi=recovered_gradient(phi_epi, W),
-        grad_lv=recovered_gradient(phi_lv, W), grad_rv=recovered_gradient(phi_rv, W) if biv else None, apex=apex,
-    )  # fmt: skip
+        psi=psi,
+        phi_epi=phi_epi,
+        phi_lv=phi_lv,
+        phi_rv=phi_rv,
+        grad_psi=recovered_gradient(psi, W),
+        grad_epi=recovered_gradient(phi_epi, W),
+        grad_lv=recovered_gradient(phi_lv, W),
+        grad_rv=recovered_gradient(phi_rv, W) if biv else None,
+        apex=apex,
+    )
 
 
 def recovered_gradient(phi: dolfinx.fem.Function, W) -> dolfinx.fem.Function:
@@ -479,9 +519,7 @@ def _scalar_element(mesh, space: str):
     match = re.fullmatch(r"Q(\d+)", space)
     if match and int(match.group(1)) >= 1:
         return basix.ufl.quadrature_element(cell, value_shape=(), degree=int(match.group(1)))
-    raise ConfigError(
-        f"fiber space = {space!r} is not one of 'P1', 'DG0', 'Q<degree>' (quadrature space, e.g. 'Q4')"
-    )
+    raise ConfigError(f"fiber space = {space!r} is not one of 'P1', 'DG0', 'Q<degree>' (quadrature space, e.g. 'Q4')")
 
 
 def function_spaces(mesh, space: str):
@@ -510,10 +548,14 @@ def _sample(coords: LaplaceCoordinates, V) -> PointPotentials:
         return f.x.array.reshape(-1, 3).copy()
 
     return PointPotentials(
-        phi_epi=vals[:, 0].copy(), phi_lv=vals[:, 1].copy(), phi_rv=vals[:, 2].copy(),
-        grad_psi=at_points(coords.grad_psi), grad_epi=at_points(coords.grad_epi),
-        grad_lv=at_points(coords.grad_lv), grad_rv=at_points(coords.grad_rv),
-    )  # fmt: skip
+        phi_epi=vals[:, 0].copy(),
+        phi_lv=vals[:, 1].copy(),
+        phi_rv=vals[:, 2].copy(),
+        grad_psi=at_points(coords.grad_psi),
+        grad_epi=at_points(coords.grad_epi),
+        grad_lv=at_points(coords.grad_lv),
+        grad_rv=at_points(coords.grad_rv),
+    )
 
 
 def evaluate_fibers(coords: LaplaceCoordinates, points: np.ndarray, angles: FiberAngles = FiberAngles()) -> dict:
@@ -537,11 +579,14 @@ def evaluate_fibers(coords: LaplaceCoordinates, points: np.ndarray, angles: Fibe
         return f.eval(points[inside], cells[inside]).reshape(inside.sum(), size)
 
     p = PointPotentials(
-        phi_epi=at_points(coords.phi_epi, 1)[:, 0], phi_lv=at_points(coords.phi_lv, 1)[:, 0],
-        phi_rv=at_points(coords.phi_rv, 1)[:, 0], grad_psi=at_points(coords.grad_psi, 3),
-        grad_epi=at_points(coords.grad_epi, 3), grad_lv=at_points(coords.grad_lv, 3),
+        phi_epi=at_points(coords.phi_epi, 1)[:, 0],
+        phi_lv=at_points(coords.phi_lv, 1)[:, 0],
+        phi_rv=at_points(coords.phi_rv, 1)[:, 0],
+        grad_psi=at_points(coords.grad_psi, 3),
+        grad_epi=at_points(coords.grad_epi, 3),
+        grad_lv=at_points(coords.grad_lv, 3),
         grad_rv=at_points(coords.grad_rv, 3),
-    )  # fmt: skip
+    )
     local = ldrb_frames(p, angles)
     out = {}
     for name, a in local.items():
@@ -694,9 +739,16 @@ def compute_fibers(
         ventricle.x.array[:] = interventricular(_sample(coords, V1))
     coords.phi_epi.name, coords.psi.name = "transmural", "apex_base"
     ms = Microstructure(
-        **out, alpha=alpha, transmural=coords.phi_epi, apex_base=coords.psi, ventricle=ventricle,
-        region=_region(coords), angles=angles, space=space, apex=coords.apex,
-    )  # fmt: skip
+        **out,
+        alpha=alpha,
+        transmural=coords.phi_epi,
+        apex_base=coords.psi,
+        ventricle=ventricle,
+        region=_region(coords),
+        angles=angles,
+        space=space,
+        apex=coords.apex,
+    )
     if cache is not None:
         save_microstructure(ms, cache)
     return ms
@@ -705,9 +757,12 @@ def compute_fibers(
 def cache_key(geometry: Geometry, angles: FiberAngles, space: str, apex_radius: float) -> str:
     """sha256 of everything the fields depend on: mesh hash, angles, space, apex radius, FORMAT_VERSION."""
     payload = {
-        "mesh": geometry.mesh_hash, "angles": asdict(angles), "space": space,
-        "apex_radius": float(apex_radius), "version": FORMAT_VERSION,
-    }  # fmt: skip
+        "mesh": geometry.mesh_hash,
+        "angles": asdict(angles),
+        "space": space,
+        "apex_radius": float(apex_radius),
+        "version": FORMAT_VERSION,
+    }
     return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()
 
 

@@ -107,9 +107,13 @@ def run_inflation(cfg: CaseConfig, out: str | Path, comm=MPI.COMM_WORLD) -> dict
     write_fields(0.0)
     i = cfg.inflation
     with Progress(
-        TextColumn("[bold blue]inflating"), BarColumn(), TextColumn("{task.percentage:>3.0f}%"),
-        TextColumn("{task.fields[state]}"), TimeElapsedColumn(), console=console,
-    ) as progress:  # fmt: skip
+        TextColumn("[bold blue]inflating"),
+        BarColumn(),
+        TextColumn("{task.percentage:>3.0f}%"),
+        TextColumn("{task.fields[state]}"),
+        TimeElapsedColumn(),
+        console=console,
+    ) as progress:
         task = progress.add_task("inflate", total=1.0, state="")
 
         def callback(load):
@@ -218,8 +222,14 @@ def previous_cycle_metrics(traces: dict[str, np.ndarray], cycle_start_index: lis
         return None, f"the previous cycle has no metrics: {exc}"
 
 
-def run_case(cfg: CaseConfig, out: str | Path, comm=MPI.COMM_WORLD, restart: str | Path | None = None,
-             resume: bool = True, progress: Callable[[int, float, str], None] | None = None) -> dict:  # fmt: skip
+def run_case(
+    cfg: CaseConfig,
+    out: str | Path,
+    comm=MPI.COMM_WORLD,
+    restart: str | Path | None = None,
+    resume: bool = True,
+    progress: Callable[[int, float, str], None] | None = None,
+) -> dict:
     """One coupled case (SPEC 7): cycles until periodic, then metrics, traces, PV loops and 3D fields.
 
     Writes in ``out`` (:class:`~heartpatch.rundir.RunDirectory`): ``metrics.json`` (last cycle, with
@@ -265,12 +275,18 @@ class RunState:
 
     def save_checkpoint(self, path: Path, **state) -> None:
         """The heartbeat's state with what identifies the case and its heart (for resume and restart checks)."""
-        self.heartbeat.save(path, case_hash=self.case_hash, mesh_hash=self.heart.geometry.mesh_hash,
-                            degree=self.heart.mechanics.degree, **state)  # fmt: skip
+        self.heartbeat.save(
+            path,
+            case_hash=self.case_hash,
+            mesh_hash=self.heart.geometry.mesh_hash,
+            degree=self.heart.mechanics.degree,
+            **state,
+        )
 
 
-def prepare_run(cfg: CaseConfig, out: str | Path, comm=MPI.COMM_WORLD, restart: str | Path | None = None,
-                resume: bool = True) -> RunState:  # fmt: skip
+def prepare_run(
+    cfg: CaseConfig, out: str | Path, comm=MPI.COMM_WORLD, restart: str | Path | None = None, resume: bool = True
+) -> RunState:
     """Build the model of the case (heart, circulation, activation, time stepping) and decide where it starts.
 
     It continues the checkpoint in ``out`` if that is of the same case (``resume``), else starts from the
@@ -353,8 +369,13 @@ class CycleFields:
                 self._update_active_stress()
                 for w in writers:
                     w.write(tm)
-                write_snapshot_vtu(run.rundir.snapshot(k, f), run.heart.geometry.mesh,
-                                   {"displacement": run.heart.mechanics.u}, self.snapshot_cells, run.comm)  # fmt: skip
+                write_snapshot_vtu(
+                    run.rundir.snapshot(k, f),
+                    run.heart.geometry.mesh,
+                    {"displacement": run.heart.mechanics.u},
+                    self.snapshot_cells,
+                    run.comm,
+                )
 
     def cycle_done(self, k: int) -> None:
         """Cycle ``k`` finished: close and remove the fields of cycle ``k - 1`` (the last cycle's are kept)."""
@@ -381,9 +402,13 @@ def beat(run: RunState, progress: Callable[[int, float, str], None] | None = Non
     hbc, hb, mech, T, console = run.cfg.heartbeat, run.heartbeat, run.heart.mechanics, run.T, run.console
     fields = CycleFields(run)
     with Progress(
-        TextColumn("[bold blue]cycle {task.fields[cycle]}"), BarColumn(), TextColumn("{task.fields[phase]}"),
-        TextColumn("{task.fields[state]}"), TimeElapsedColumn(), console=console,
-    ) as bar:  # fmt: skip
+        TextColumn("[bold blue]cycle {task.fields[cycle]}"),
+        BarColumn(),
+        TextColumn("{task.fields[phase]}"),
+        TextColumn("{task.fields[state]}"),
+        TimeElapsedColumn(),
+        console=console,
+    ) as bar:
         task = bar.add_task("beat", total=T, cycle=1, phase="", state="")
 
         def on_step(k, t, phase):
@@ -401,8 +426,15 @@ def beat(run: RunState, progress: Callable[[int, float, str], None] | None = Non
             console.print(f"cycle {k + 1}: {hb.result.cycle_seconds[-1]:.1f} s, periodicity error {err:.2e}")
 
         try:
-            hb.run(max_cycles=hbc.max_cycles, tol=hbc.periodicity_tol, min_cycles=hbc.min_cycles, progress=on_step,
-                   on_cycle=on_cycle, prefit=hbc.prefit, accelerate=hbc.accelerate)  # fmt: skip
+            hb.run(
+                max_cycles=hbc.max_cycles,
+                tol=hbc.periodicity_tol,
+                min_cycles=hbc.min_cycles,
+                progress=on_step,
+                on_cycle=on_cycle,
+                prefit=hbc.prefit,
+                accelerate=hbc.accelerate,
+            )
         except SolverError as exc:
             fields.close()
             raise record_failure(run, exc) from exc
@@ -424,14 +456,23 @@ def record_failure(run: RunState, exc: SolverError) -> SolverError:
     done = rd.checkpoint_state().get("cycles_done")
     if run.comm.rank == 0:
         rd.write_traces(heartbeat_traces(hb), failed=True)
-        rd.write_failure({
-            "name": cfg.name, "status": "failed", "error": str(exc), "error_type": type(exc).__name__,
-            "last_good_state": where, "step_cuts": r.step_cuts,
-            "checkpoint": {"file": rd.checkpoint.name, "cycles_done": done} if done is not None else None,
-            "provenance": provenance(cfg, run.heart.geometry.mesh_hash, run.comm),
-        })  # fmt: skip
-    resume = (f"; resume from {rd.checkpoint} (after cycle {done}) e.g. with a smaller heartbeat.dt_min" if done
-              else "; no cycle finished, so a re-run starts from the beginning")  # fmt: skip
+        rd.write_failure(
+            {
+                "name": cfg.name,
+                "status": "failed",
+                "error": str(exc),
+                "error_type": type(exc).__name__,
+                "last_good_state": where,
+                "step_cuts": r.step_cuts,
+                "checkpoint": {"file": rd.checkpoint.name, "cycles_done": done} if done is not None else None,
+                "provenance": provenance(cfg, run.heart.geometry.mesh_hash, run.comm),
+            }
+        )
+    resume = (
+        f"; resume from {rd.checkpoint} (after cycle {done}) e.g. with a smaller heartbeat.dt_min"
+        if done
+        else "; no cycle finished, so a re-run starts from the beginning"
+    )
     return type(exc)(
         f"{exc}. Last good state (cycle {where['cycle']}, t = {where['t']:.4f} s, {where['phase']}) saved to "
         f"{rd.failed_state}{resume}"
@@ -467,7 +508,7 @@ def collect(run: RunState) -> RunResult:
         "periodic": bool(r.periodicity_errors and r.periodicity_errors[-1] < hbc.periodicity_tol),
         "seconds_per_cycle": r.cycle_seconds,
         "steps_last_cycle": len(traces["t"]) - 1 - i0,
-        "newton_iterations_per_step_last_cycle": float(np.mean(r.newton_iterations[i0 + 1:])),
+        "newton_iterations_per_step_last_cycle": float(np.mean(r.newton_iterations[i0 + 1 :])),
         "step_cuts": r.step_cuts,
         "dofs": run.dofs,
         "activation": run.activation.source,

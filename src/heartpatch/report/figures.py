@@ -65,8 +65,13 @@ def plot_pv_groups(study: Study, results: dict[str, VariantResult], fig_dir: Pat
                 tr = traces(n)
                 if tr is not None:
                     style = "-" if n == study.healthy else "--"
-                    ax.plot(*pv_loop(tr, c), style, color="black" if j == 0 else "0.5", lw=1.2,
-                            label=study.variants[n].label)  # fmt: skip
+                    ax.plot(
+                        *pv_loop(tr, c),
+                        style,
+                        color="black" if j == 0 else "0.5",
+                        lw=1.2,
+                        label=study.variants[n].label,
+                    )
             ax.set_xlabel(f"{c} volume [mL]")
             ax.set_ylabel(f"{c} pressure [mmHg]")
             ax.grid(alpha=0.3)
@@ -112,8 +117,15 @@ def plot_metrics_vs_activation(study: Study, values: dict, path: Path, unc: dict
     for ax, m in zip(axes.ravel(), FR_METRICS, strict=True):
         for i, (label, s) in enumerate(series.items()):
             yerr = None if unc is None else [_u(unc, v.name, m) for v in s]
-            ax.errorbar([100 * v.traits.activation for v in s], [values[v.name][m] for v in s], yerr=yerr, fmt="o",
-                        ls=_LINESTYLES[i % len(_LINESTYLES)], capsize=2, label=label)  # fmt: skip
+            ax.errorbar(
+                [100 * v.traits.activation for v in s],
+                [values[v.name][m] for v in s],
+                yerr=yerr,
+                fmt="o",
+                ls=_LINESTYLES[i % len(_LINESTYLES)],
+                capsize=2,
+                label=label,
+            )
         for j, n in enumerate(refs):
             colour = ("black", "0.4", "0.7")[min(j, 2)]
             ax.axhline(values[n][m], color=colour, lw=1, ls=(":" if j else "-"), label=study.variants[n].label)
@@ -153,9 +165,15 @@ def plot_recovery_vs_activation(study: Study, values: dict, path: Path, paper: d
                     ys = [fr[v.name][m] for v in s]
                     if all(y is None for y in ys):
                         continue
-                    ax.plot([100 * v.traits.activation for v in s], [np.nan if y is None else y for y in ys], "o",
-                            color=colours[m], ls=_LINESTYLES[i % len(_LINESTYLES)], ms=4,
-                            label=f"{LABELS[m]}, {label}")  # fmt: skip
+                    ax.plot(
+                        [100 * v.traits.activation for v in s],
+                        [np.nan if y is None else y for y in ys],
+                        "o",
+                        color=colours[m],
+                        ls=_LINESTYLES[i % len(_LINESTYLES)],
+                        ms=4,
+                        label=f"{LABELS[m]}, {label}",
+                    )
                 i += 1
             ax.axhline(0.0, color="0.5", lw=0.8)
             ax.set_title(f"{kind} patches ({title})")
@@ -182,7 +200,9 @@ def _infarct_view(grids: dict[str, object]) -> np.ndarray:
     return np.array([0.0, -1.0, 0.0])
 
 
-def render_fiber_stretch(study: Study, results: dict[str, VariantResult], fig_dir: Path) -> tuple[dict[str, Path], list[str]]:
+def render_fiber_stretch(
+    study: Study, results: dict[str, VariantResult], fig_dir: Path
+) -> tuple[dict[str, Path], list[str]]:
     """lambda_f at ``study.fiber_stretch_time`` of the selected variants (deformed, seen from the infarct, and a
     long-axis section through it), one PNG each with a common colour range; the healthy shape in light grey.
 
@@ -221,13 +241,22 @@ def render_fiber_stretch(study: Study, results: dict[str, VariantResult], fig_di
         size = float(np.ptp(g.points, axis=0).max())
         centre = np.asarray(g.center)
         section = np.cross([0.0, 0.0, 1.0], view)
-        for col, (title, normal, cut) in enumerate((("epicardium, seen from the infarct", view, False),
-                                                    ("long-axis section through the infarct", section, True))):
+        for col, (title, normal, cut) in enumerate(
+            (
+                ("epicardium, seen from the infarct", view, False),
+                ("long-axis section through the infarct", section, True),
+            )
+        ):
             p.subplot(0, col)
             p.add_text(f"{study.variants[n].label}: {title}", font_size=10, color="black")
             mesh = g.clip(normal=normal, origin=centre) if cut else g.extract_surface(algorithm=None)
-            p.add_mesh(mesh, scalars="lambda_f", cmap="coolwarm", clim=clim,
-                       scalar_bar_args={"title": "fiber stretch", "color": "black"})  # fmt: skip
+            p.add_mesh(
+                mesh,
+                scalars="lambda_f",
+                cmap="coolwarm",
+                clim=clim,
+                scalar_bar_args={"title": "fiber stretch", "color": "black"},
+            )
             if healthy is not None and n != study.healthy:  # the healthy shape, traced in light grey
                 outline = healthy.clip(normal=normal, origin=centre) if cut else healthy
                 p.add_mesh(outline.extract_feature_edges(), color="lightgrey", line_width=1)
@@ -239,5 +268,3 @@ def render_fiber_stretch(study: Study, results: dict[str, VariantResult], fig_di
         p.close()
         out[n] = path
     return out, notes
-
-

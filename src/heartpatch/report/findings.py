@@ -44,8 +44,15 @@ PUMP_METRICS = ("sv_ml", "sw_j")
 
 LABELS = {"edv_ml": "EDV", "esv_ml": "ESV", "sv_ml": "SV", "ef": "EF", "sw_j": "SW", "p_peak_mmhg": "peak p"}
 UNITS = {"edv_ml": "mL", "esv_ml": "mL", "sv_ml": "mL", "ef": "", "sw_j": "J", "p_peak_mmhg": "mmHg"}
-_FMT = {"edv_ml": "{:.2f}", "esv_ml": "{:.2f}", "sv_ml": "{:.2f}", "ef": "{:.4f}", "sw_j": "{:.4f}",
-        "p_peak_mmhg": "{:.1f}", "fr": "{:.3f}"}  # fmt: skip
+_FMT = {
+    "edv_ml": "{:.2f}",
+    "esv_ml": "{:.2f}",
+    "sv_ml": "{:.2f}",
+    "ef": "{:.4f}",
+    "sw_j": "{:.4f}",
+    "p_peak_mmhg": "{:.1f}",
+    "fr": "{:.3f}",
+}
 
 
 def fmt(metric: str, x: float | None, unit: bool = True) -> str:
@@ -65,8 +72,9 @@ def paper_values(study: Study) -> dict[str, dict[str, float]]:
     return {n: v.paper.metrics() for n, v in study.variants.items() if v.paper is not None}
 
 
-def fractional_recoveries(study: Study, values: dict[str, dict[str, float]], metrics=FR_METRICS
-                          ) -> dict[str, dict[str, float | None]]:  # fmt: skip
+def fractional_recoveries(
+    study: Study, values: dict[str, dict[str, float]], metrics=FR_METRICS
+) -> dict[str, dict[str, float | None]]:
     """FR of ``metrics`` (default SV, SW, EF and peak pressure) of each variant with a reference (SPEC 9), None
     where undefined."""
     out = {}
@@ -111,9 +119,16 @@ class Finding:
         return {"holds": True, "does not hold": False}.get(self.verdict)
 
     def as_dict(self) -> dict:
-        return {"key": self.key, "statement": self.statement, "verdict": self.verdict, "holds": self.holds,
-                "signs_agree": self.signs_agree, "margin": self.margin, "margin_text": margin_text(self),
-                "detail": self.detail}  # fmt: skip
+        return {
+            "key": self.key,
+            "statement": self.statement,
+            "verdict": self.verdict,
+            "holds": self.holds,
+            "signs_agree": self.signs_agree,
+            "margin": self.margin,
+            "margin_text": margin_text(self),
+            "detail": self.detail,
+        }
 
 
 def margin_text(f: Finding) -> str:
@@ -123,8 +138,13 @@ def margin_text(f: Finding) -> str:
         return ""
     metric = m["metric"]
     u = m["uncertainty"]
-    us = ("uncertainty unknown" if u is None else "exact values" if u == 0
-          else f"uncertainty {u:.2g} {UNITS.get(metric, '')}".rstrip())  # fmt: skip
+    us = (
+        "uncertainty unknown"
+        if u is None
+        else "exact values"
+        if u == 0
+        else f"uncertainty {u:.2g} {UNITS.get(metric, '')}".rstrip()
+    )
     return f"{m['comparison']}: difference {_num(metric, m['difference'], sign=True)}, {us}"
 
 
@@ -184,20 +204,31 @@ def _pm(metric: str, x: float, u: float | None, unit: bool = True) -> str:
 
 
 def _note(c: Comparison) -> str:
-    return {"supports": "", "contradicts": "", "unresolved": " (within uncertainty)" if c.u is not None
-            else " (uncertainty unknown)"}[c.state]  # fmt: skip
+    return {
+        "supports": "",
+        "contradicts": "",
+        "unresolved": " (within uncertainty)" if c.u is not None else " (uncertainty unknown)",
+    }[c.state]
 
 
-def _compare(d: _Data, pairs: list[tuple[Variant, Variant]], metrics=PUMP_METRICS, greater: bool = True
-             ) -> tuple[list[Comparison], list[str]]:  # fmt: skip
+def _compare(
+    d: _Data, pairs: list[tuple[Variant, Variant]], metrics=PUMP_METRICS, greater: bool = True
+) -> tuple[list[Comparison], list[str]]:
     """Each pair (a, b) should have X_a > X_b (``greater``; else X_a < X_b) for every metric: the comparisons and
     the lines of numbers."""
     comps, lines = [], []
     for a, b in pairs:
         parts = []
         for m in metrics:
-            c = Comparison(f"{a.label} vs {b.label} {LABELS[m]}", m, d.x(a, m), d.x(b, m), d.u(a, m), d.u(b, m),
-                           ">" if greater else "<")  # fmt: skip
+            c = Comparison(
+                f"{a.label} vs {b.label} {LABELS[m]}",
+                m,
+                d.x(a, m),
+                d.x(b, m),
+                d.u(a, m),
+                d.u(b, m),
+                ">" if greater else "<",
+            )
             comps.append(c)
             good = c.diff > 0
             sign = (">" if good else "<=") if greater else ("<" if good else ">=")
@@ -232,21 +263,30 @@ def _fibrotic_pumps_less(d: _Data):
 
 def _monotone_in_activation(d: _Data):
     series = _series(_transmural(d), lambda v: (v.traits.morphology, v.traits.fibers, v.traits.stiffness))
-    series = {k: sorted(s, key=lambda v: v.traits.activation) for k, s in series.items()
-              if len({v.traits.activation for v in s}) >= 2}  # fmt: skip
+    series = {
+        k: sorted(s, key=lambda v: v.traits.activation)
+        for k, s in series.items()
+        if len({v.traits.activation for v in s}) >= 2
+    }
     if not series:
         return None, "needs transmural patches differing only in activation"
     comps, lines = [], []
     for (_morph, fibers, stiff), s in series.items():
         parts = []
         for m in PUMP_METRICS:
-            cs = [Comparison(f"{b.label} vs {a.label} {LABELS[m]}", m, d.x(b, m), d.x(a, m), d.u(b, m), d.u(a, m))
-                  for a, b in zip(s, s[1:], strict=False)]
+            cs = [
+                Comparison(f"{b.label} vs {a.label} {LABELS[m]}", m, d.x(b, m), d.x(a, m), d.u(b, m), d.u(a, m))
+                for a, b in zip(s, s[1:], strict=False)
+            ]
             comps += cs
             inc = all(c.diff > 0 for c in cs)
             notes = "".join(dict.fromkeys(_note(c) for c in cs))
-            parts.append(f"{LABELS[m]} " + " < ".join(_pm(m, d.x(v, m), d.u(v, m), False) for v in s)
-                         + ("" if inc else " (not monotonic)") + notes)  # fmt: skip
+            parts.append(
+                f"{LABELS[m]} "
+                + " < ".join(_pm(m, d.x(v, m), d.u(v, m), False) for v in s)
+                + ("" if inc else " (not monotonic)")
+                + notes
+            )
         acts = ", ".join(_pct(v.traits.activation) for v in s)
         lines.append(f"{fibers}, stiffness x{stiff:g} ({acts}): " + "; ".join(parts))
     return comps, "; ".join(lines)
@@ -280,14 +320,26 @@ def _alignment_benefit_grows(d: _Data):
             gain = [d.x(by[a, "native"], m) - d.x(by[a, "circumferential"], m) for a in acts]
             u = [add_uncertainties(d.u(by[a, "native"], m), d.u(by[a, "circumferential"], m)) for a in acts]
             pair = {a: f"{by[a, 'native'].label} - {by[a, 'circumferential'].label}" for a in acts}
-            cs = [Comparison(f"native - circumferential {LABELS[m]}: {pair[acts[i + 1]]} vs {pair[acts[i]]}", m,
-                             gain[i + 1], gain[i], u[i + 1], u[i]) for i in range(len(acts) - 1)]  # fmt: skip
+            cs = [
+                Comparison(
+                    f"native - circumferential {LABELS[m]}: {pair[acts[i + 1]]} vs {pair[acts[i]]}",
+                    m,
+                    gain[i + 1],
+                    gain[i],
+                    u[i + 1],
+                    u[i],
+                )
+                for i in range(len(acts) - 1)
+            ]
             comps += cs
             inc = all(c.diff > 0 for c in cs)
             notes = "".join(dict.fromkeys(_note(c) for c in cs))
-            lines.append(f"native - circumferential {LABELS[m]} at " + ", ".join(
-                f"{_pct(a)}: {_pm(m, x, ux)}" for a, x, ux in zip(acts, gain, u, strict=True))
-                + ("" if inc else " (not growing)") + notes)  # fmt: skip
+            lines.append(
+                f"native - circumferential {LABELS[m]} at "
+                + ", ".join(f"{_pct(a)}: {_pm(m, x, ux)}" for a, x, ux in zip(acts, gain, u, strict=True))
+                + ("" if inc else " (not growing)")
+                + notes
+            )
     if not comps:
         return None, "needs native and circumferential patches at two or more activations"
     return comps, "; ".join(lines)
@@ -310,8 +362,7 @@ def _softer_helps_stiffer_hurts(d: _Data):
         fa, fb = d.fr.get(a.name, {}).get("sv_ml"), d.fr.get(b.name, {}).get("sv_ml")
         if fa is not None and fb is not None:
             ua, ub = d.fr_u.get(a.name, {}).get("sv_ml"), d.fr_u.get(b.name, {}).get("sv_ml")
-            lines.append(f"FR(SV) {a.label} {_pm('fr', fa, ua)} vs {b.label} {_pm('fr', fb, ub)} "
-                         f"(gain {fa - fb:+.3f})")  # fmt: skip
+            lines.append(f"FR(SV) {a.label} {_pm('fr', fa, ua)} vs {b.label} {_pm('fr', fb, ub)} (gain {fa - fb:+.3f})")
     return comps, "; ".join(lines)
 
 
@@ -320,8 +371,12 @@ def _transmural_beats_surface(d: _Data):
     pairs = []
     for s in d.have(lambda v: v.traits.patch == "surface"):
         t = s.traits
-        pairs += [(v, s) for v in trans if (v.traits.morphology, v.traits.activation, v.traits.stiffness)
-                  == (t.morphology, t.activation, t.stiffness)]  # fmt: skip
+        pairs += [
+            (v, s)
+            for v in trans
+            if (v.traits.morphology, v.traits.activation, v.traits.stiffness)
+            == (t.morphology, t.activation, t.stiffness)
+        ]
     if not pairs:
         return None, "needs a transmural and a surface patch of equal activation and stiffness"
     comps, lines = _compare(d, pairs)
@@ -343,44 +398,75 @@ def _surface_restricts_filling(d: _Data):
 def _surface_better_thinned(d: _Data):
     surf = d.have(lambda v: v.traits.patch == "surface")
     by = {(v.traits.morphology, v.traits.activation, v.traits.stiffness): v for v in surf}
-    pairs = [(by["thinned", a, s], v) for (morph, a, s), v in by.items() if morph == "acute" and ("thinned", a, s) in by]
-    pairs = [(t, a) for t, a in pairs if all(d.fr.get(n.name, {}).get(m) is not None for n in (t, a) for m in PUMP_METRICS)]
+    pairs = [
+        (by["thinned", a, s], v) for (morph, a, s), v in by.items() if morph == "acute" and ("thinned", a, s) in by
+    ]
+    pairs = [
+        (t, a) for t, a in pairs if all(d.fr.get(n.name, {}).get(m) is not None for n in (t, a) for m in PUMP_METRICS)
+    ]
     if not pairs:
         return None, "needs surface patches on both morphologies with their references and the healthy case"
     comps, lines = [], []
     for thin, acute in pairs:
         parts = []
         for m in PUMP_METRICS:
-            c = Comparison(f"{thin.label} vs {acute.label} FR({LABELS[m]})", "fr", d.fr[thin.name][m],
-                           d.fr[acute.name][m], d.fr_u[thin.name][m], d.fr_u[acute.name][m])  # fmt: skip
+            c = Comparison(
+                f"{thin.label} vs {acute.label} FR({LABELS[m]})",
+                "fr",
+                d.fr[thin.name][m],
+                d.fr[acute.name][m],
+                d.fr_u[thin.name][m],
+                d.fr_u[acute.name][m],
+            )
             comps.append(c)
-            parts.append(f"FR({LABELS[m]}) {_pm('fr', c.a, c.u_a)} {'>' if c.diff > 0 else '<='} "
-                         f"{_pm('fr', c.b, c.u_b)}{_note(c)}")  # fmt: skip
+            parts.append(
+                f"FR({LABELS[m]}) {_pm('fr', c.a, c.u_a)} {'>' if c.diff > 0 else '<='} "
+                f"{_pm('fr', c.b, c.u_b)}{_note(c)}"
+            )
         lines.append(f"{thin.label} vs {acute.label}: " + ", ".join(parts))
     return comps, "; ".join(lines)
 
 
 FINDINGS: tuple[tuple[str, str, Callable], ...] = (
     ("fibrotic_pumps_less", "The fibrotic heart pumps less than the healthy one", _fibrotic_pumps_less),
-    ("monotone_in_activation", "Transmural patch function rises monotonically with activation",
-     _monotone_in_activation),
+    (
+        "monotone_in_activation",
+        "Transmural patch function rises monotonically with activation",
+        _monotone_in_activation,
+    ),
     ("fiber_order", "At equal activation, native fibers beat circumferential, which beat longitudinal", _fiber_order),
-    ("alignment_benefit_grows", "The benefit of native fiber alignment grows with activation",
-     _alignment_benefit_grows),
-    ("softer_helps_stiffer_hurts", "A softer transmural patch helps slightly, a stiffer one hurts",
-     _softer_helps_stiffer_hurts),
-    ("transmural_beats_surface", "Transmural patches beat surface patches at equal activation",
-     _transmural_beats_surface),
-    ("surface_restricts_filling", "Surface patches restrict filling (LV EDV below the fibrotic heart's)",
-     _surface_restricts_filling),
-    ("surface_better_thinned", "Surface patches help more on the thinned morphology (higher fractional recovery)",
-     _surface_better_thinned),
-)  # fmt: skip
+    (
+        "alignment_benefit_grows",
+        "The benefit of native fiber alignment grows with activation",
+        _alignment_benefit_grows,
+    ),
+    (
+        "softer_helps_stiffer_hurts",
+        "A softer transmural patch helps slightly, a stiffer one hurts",
+        _softer_helps_stiffer_hurts,
+    ),
+    (
+        "transmural_beats_surface",
+        "Transmural patches beat surface patches at equal activation",
+        _transmural_beats_surface,
+    ),
+    (
+        "surface_restricts_filling",
+        "Surface patches restrict filling (LV EDV below the fibrotic heart's)",
+        _surface_restricts_filling,
+    ),
+    (
+        "surface_better_thinned",
+        "Surface patches help more on the thinned morphology (higher fractional recovery)",
+        _surface_better_thinned,
+    ),
+)
 """(key, statement, check) of each finding of the paper's Highlights and Discussion (SPEC 10)."""
 
 
-def check_findings(study: Study, values: dict[str, dict[str, float]],
-                   uncertainties: dict[str, dict[str, float | None]] | None = None) -> list[Finding]:  # fmt: skip
+def check_findings(
+    study: Study, values: dict[str, dict[str, float]], uncertainties: dict[str, dict[str, float | None]] | None = None
+) -> list[Finding]:
     """Check every finding of :data:`FINDINGS` on LV ``values`` (variant name -> metric -> value) with their
     ``uncertainties`` (variant name -> metric -> u, None where unknown; ``uncertainties`` None: the values are
     exact, as the paper's Table 3 is taken).
@@ -388,14 +474,27 @@ def check_findings(study: Study, values: dict[str, dict[str, float]],
     ``values`` may cover only some variants (failed ones are left out); a finding whose comparisons are all
     missing is "not checked". The verdict rule: :func:`heartpatch.report.uncertainty.verdict`.
     """
-    d = _Data(study, values, uncertainties, fractional_recoveries(study, values),
-              fr_uncertainties(study, values, uncertainties, FR_METRICS))  # fmt: skip
+    d = _Data(
+        study,
+        values,
+        uncertainties,
+        fractional_recoveries(study, values),
+        fr_uncertainties(study, values, uncertainties, FR_METRICS),
+    )
     out = []
     for key, statement, check in FINDINGS:
         comps, detail = check(d)
         v, decisive = verdict(comps or [])
-        out.append(Finding(key, statement, v, detail, None if decisive is None else decisive.as_dict(),
-                           None if not comps else all(c.diff > 0 for c in comps)))  # fmt: skip
+        out.append(
+            Finding(
+                key,
+                statement,
+                v,
+                detail,
+                None if decisive is None else decisive.as_dict(),
+                None if not comps else all(c.diff > 0 for c in comps),
+            )
+        )
     return out
 
 
@@ -413,8 +512,7 @@ def metrics_rows(study: Study, results: dict[str, VariantResult], mesh: MeshUnce
     rows = []
     for name, r in results.items():
         v = r.variant
-        row = {"variant": name, "label": v.label, "group": v.group, "reference": v.reference or "",
-               "state": r.state}  # fmt: skip
+        row = {"variant": name, "label": v.label, "group": v.group, "reference": v.reference or "", "state": r.state}
         for c, m in (("LV", r.lv()), ("RV", r.rv())):
             for k in METRICS:
                 row[f"{c.lower()}_{k}"] = None if m is None else m[k]
@@ -428,9 +526,15 @@ def metrics_rows(study: Study, results: dict[str, VariantResult], mesh: MeshUnce
             row[f"paper_fr_{k}"] = fr_paper[name][k]
         s = r.summary or {}
         errs = s.get("periodicity_errors") or [None]
-        row.update(cycles=s.get("cycles"), periodic=s.get("periodic"), periodicity_error=errs[-1],
-                   uncertainty=uncertainty_status(r), mesh_uncertainty=mesh.source if mesh else MESH_NOT_ESTIMATED,
-                   wall_seconds=(r.record or {}).get("wall_seconds"), message=r.message)  # fmt: skip
+        row.update(
+            cycles=s.get("cycles"),
+            periodic=s.get("periodic"),
+            periodicity_error=errs[-1],
+            uncertainty=uncertainty_status(r),
+            mesh_uncertainty=mesh.source if mesh else MESH_NOT_ESTIMATED,
+            wall_seconds=(r.record or {}).get("wall_seconds"),
+            message=r.message,
+        )
         rows.append(row)
     return rows
 
@@ -441,8 +545,9 @@ def _float(x) -> float | None:
     return float(x)
 
 
-def record_values(rows: list[dict], chamber: str = "LV") -> tuple[dict[str, dict[str, float]],
-                                                                 dict[str, dict[str, float | None]]]:  # fmt: skip
+def record_values(
+    rows: list[dict], chamber: str = "LV"
+) -> tuple[dict[str, dict[str, float]], dict[str, dict[str, float | None]]]:
     """The values and uncertainties of ``chamber`` of the finished variants in a written record (the rows of
     :func:`metrics_rows`, as dicts or as read back from ``metrics.csv``): the input of :func:`check_findings`."""
     c = chamber.lower()
@@ -463,4 +568,3 @@ def write_csv(rows: list[dict], path: Path) -> Path:
     for row in rows:
         w.writerow({k: ("" if x is None else f"{x:.8g}" if isinstance(x, float) else x) for k, x in row.items()})
     return atomic_write_text(path, buf.getvalue())
-

@@ -81,8 +81,7 @@ def _verdict(f: Finding | None) -> str:
         return '<span class="na">-</span>'
     margin = margin_text(f)
     margin = f"<br>rests on {_e(margin)}" if margin else ""
-    return (f'<span class="{_CLASS[f.verdict]}">{f.verdict}</span>{margin}<br>'
-            f'<span class="small">{_e(f.detail)}</span>')  # fmt: skip
+    return f'<span class="{_CLASS[f.verdict]}">{f.verdict}</span>{margin}<br><span class="small">{_e(f.detail)}</span>'
 
 
 def _pm(metric: str, x, u, digits=None) -> str:
@@ -102,40 +101,85 @@ def _img(path: Path | None, out: Path, caption: str = "") -> str:
 
 
 def _metrics_table(rows: list[dict]) -> str:
-    head = ["variant", "group", "state", "EDV", "ESV", "SV", "EF", "SW", "peak p", "FR SV", "FR SW", "FR EF",
-            "FR peak", "paper SV", "paper SW", "paper EF", "paper peak", "paper FR SV", "paper FR SW"]  # fmt: skip
+    head = [
+        "variant",
+        "group",
+        "state",
+        "EDV",
+        "ESV",
+        "SV",
+        "EF",
+        "SW",
+        "peak p",
+        "FR SV",
+        "FR SW",
+        "FR EF",
+        "FR peak",
+        "paper SV",
+        "paper SW",
+        "paper EF",
+        "paper peak",
+        "paper FR SV",
+        "paper FR SW",
+    ]
     units = ["", "", "", "mL", "mL", "mL", "", "J", "mmHg", "", "", "", "", "mL", "J", "", "mmHg", "", ""]
-    h = "".join(f'<th class="{"l" if i < 3 else ""}">{_e(c)}{"<br>[" + u + "]" if u else ""}</th>'
-                for i, (c, u) in enumerate(zip(head, units, strict=True)))  # fmt: skip
+    h = "".join(
+        f'<th class="{"l" if i < 3 else ""}">{_e(c)}{"<br>[" + u + "]" if u else ""}</th>'
+        for i, (c, u) in enumerate(zip(head, units, strict=True))
+    )
     body = []
     for r in rows:
-        cells = [f'<td class="l">{_e(r["label"])}</td>', f'<td class="l">{_e(r["group"])}</td>',
-                 f'<td class="l">{_e(r["state"])}</td>']  # fmt: skip
+        cells = [
+            f'<td class="l">{_e(r["label"])}</td>',
+            f'<td class="l">{_e(r["group"])}</td>',
+            f'<td class="l">{_e(r["state"])}</td>',
+        ]
         if r["state"] != "done":
             cells.append(f'<td class="l" colspan="10">{_e(r["message"])}</td>')
         else:
             cells += [f"<td>{_pm(k, r[f'lv_{k}'], r[f'u_lv_{k}'])}</td>" for k in METRICS]
             cells += [f"<td>{_pm(k, r[f'fr_{k}'], r[f'u_fr_{k}'], 3)}</td>" for k in FR_METRICS]
         cells += [f"<td>{fmt(k, r[f'paper_{k}'], False)}</td>" for k in FR_METRICS]
-        cells += ["<td>-</td>" if r[f"paper_fr_{k}"] is None else f"<td>{r[f'paper_fr_{k}']:.3f}</td>"
-                  for k in ("sv_ml", "sw_j")]  # fmt: skip
+        cells += [
+            "<td>-</td>" if r[f"paper_fr_{k}"] is None else f"<td>{r[f'paper_fr_{k}']:.3f}</td>"
+            for k in ("sv_ml", "sw_j")
+        ]
         body.append(f'<tr class="{_e(r["state"])}">{"".join(cells)}</tr>')
     return f"<table><tr>{h}</tr>{''.join(body)}</table>"
 
 
 def _rv_table(rows: list[dict]) -> str:
-    h = "".join(f"<th>{c}</th>" for c in ("variant", "EDV [mL]", "ESV [mL]", "SV [mL]", "EF", "SW [J]", "peak p [mmHg]"))
+    h = "".join(
+        f"<th>{c}</th>" for c in ("variant", "EDV [mL]", "ESV [mL]", "SV [mL]", "EF", "SW [J]", "peak p [mmHg]")
+    )
     body = "".join(
-        f'<tr><td class="l">{_e(r["label"])}</td>' + "".join(f"<td>{_pm(k, r[f'rv_{k}'], r[f'u_rv_{k}'])}</td>"
-                                                            for k in METRICS)
-        + "</tr>" for r in rows if r["state"] == "done"
-    )  # fmt: skip
+        f'<tr><td class="l">{_e(r["label"])}</td>'
+        + "".join(f"<td>{_pm(k, r[f'rv_{k}'], r[f'u_rv_{k}'])}</td>" for k in METRICS)
+        + "</tr>"
+        for r in rows
+        if r["state"] == "done"
+    )
     return f"<table><tr>{h}</tr>{body}</table>"
 
 
 def _provenance_table(study: Study, results: dict[str, VariantResult]) -> str:
-    head = ("variant", "hash", "mesh hash", "dofs", "P", "quad.", "dt active/passive [s]", "Newton rtol / max it.",
-            "linear solver", "MPI ranks", "cycles", "periodicity error", "s / cycle", "wall time [s]", "version")
+    head = (
+        "variant",
+        "hash",
+        "mesh hash",
+        "dofs",
+        "P",
+        "quad.",
+        "dt active/passive [s]",
+        "Newton rtol / max it.",
+        "linear solver",
+        "MPI ranks",
+        "cycles",
+        "periodicity error",
+        "s / cycle",
+        "wall time [s]",
+        "version",
+    )
     body = []
     for n, r in results.items():
         c = r.variant.config
@@ -144,15 +188,28 @@ def _provenance_table(study: Study, results: dict[str, VariantResult]) -> str:
         prov = s.get("provenance", {})
         spc = s.get("seconds_per_cycle") or []
         err = (s.get("periodicity_errors") or [None])[-1]
-        cells = [r.variant.label, r.variant.hash, prov.get("mesh_hash") or "-", s.get("dofs", "-"), num["degree"],
-                 num["quadrature_degree"], f"{hb['dt_active']:g} / {hb['dt_passive']:g}",
-                 f"{num['rtol']:g} / {num['max_iterations']}", num["linear_solver"], prov.get("mpi_size", "-"),
-                 s.get("cycles", "-"), "-" if err is None else f"{err:.2e}",
-                 f"{np.mean(spc):.1f}" if spc else "-",
-                 "-" if rec.get("wall_seconds") is None else f"{rec['wall_seconds']:.0f}",
-                 prov.get("heartpatch_version", "-")]  # fmt: skip
-        body.append("<tr>" + "".join(f'<td class="{"l" if i in (0, 1, 2) else ""}">{_e(x)}</td>'
-                                     for i, x in enumerate(cells)) + "</tr>")  # fmt: skip
+        cells = [
+            r.variant.label,
+            r.variant.hash,
+            prov.get("mesh_hash") or "-",
+            s.get("dofs", "-"),
+            num["degree"],
+            num["quadrature_degree"],
+            f"{hb['dt_active']:g} / {hb['dt_passive']:g}",
+            f"{num['rtol']:g} / {num['max_iterations']}",
+            num["linear_solver"],
+            prov.get("mpi_size", "-"),
+            s.get("cycles", "-"),
+            "-" if err is None else f"{err:.2e}",
+            f"{np.mean(spc):.1f}" if spc else "-",
+            "-" if rec.get("wall_seconds") is None else f"{rec['wall_seconds']:.0f}",
+            prov.get("heartpatch_version", "-"),
+        ]
+        body.append(
+            "<tr>"
+            + "".join(f'<td class="{"l" if i in (0, 1, 2) else ""}">{_e(x)}</td>' for i, x in enumerate(cells))
+            + "</tr>"
+        )
     return "<table><tr>" + "".join(f"<th>{_e(h)}</th>" for h in head) + "</tr>" + "".join(body) + "</table>"
 
 
@@ -160,10 +217,14 @@ def _findings_table(model: list[Finding], paper: list[Finding] | None) -> str:
     rows = []
     for i, f in enumerate(model):
         p = paper[i] if paper else None
-        rows.append(f'<tr><td class="l">{_e(f.statement)}</td><td class="l">{_verdict(f)}</td>'
-                    f'<td class="l">{_verdict(p)}</td></tr>')  # fmt: skip
-    return ('<table><tr><th class="l">finding (SPEC 10)</th><th class="l">this study</th>'
-            '<th class="l">paper, Table 3 (same check)</th></tr>' + "".join(rows) + "</table>")  # fmt: skip
+        rows.append(
+            f'<tr><td class="l">{_e(f.statement)}</td><td class="l">{_verdict(f)}</td>'
+            f'<td class="l">{_verdict(p)}</td></tr>'
+        )
+    return (
+        '<table><tr><th class="l">finding (SPEC 10)</th><th class="l">this study</th>'
+        '<th class="l">paper, Table 3 (same check)</th></tr>' + "".join(rows) + "</table>"
+    )
 
 
 UNCERTAINTY_NOTE = (
@@ -179,8 +240,9 @@ UNCERTAINTY_NOTE = (
 )
 
 
-def study_findings(study: Study, results: dict[str, VariantResult], mesh: MeshUncertainty | None
-                   ) -> tuple[list[Finding], list[Finding] | None]:  # fmt: skip
+def study_findings(
+    study: Study, results: dict[str, VariantResult], mesh: MeshUncertainty | None
+) -> tuple[list[Finding], list[Finding] | None]:
     """The findings on this study's values with their uncertainties, and on the paper's table (exact)."""
     paper = paper_values(study)
     findings = check_findings(study, model_values(results), model_uncertainties(results, mesh, "LV"))
@@ -207,17 +269,24 @@ def build_report(out: str | Path, mesh_file: str | Path | None = None) -> Path:
     write_csv(rows, out / "metrics.csv")
     values, paper = model_values(results), paper_values(study)
     findings, findings_paper = study_findings(study, results, mesh)
-    atomic_write_json(out / "findings.json", {
-        "pump_metrics": list(PUMP_METRICS),
-        "uncertainty": {"method": UNCERTAINTY_METHOD, "combination": "sum (worst case; errors of unknown sign)",
-                        "mesh": mesh.source if mesh else MESH_NOT_ESTIMATED,
-                        "paper": "exact: Table 3 gives no uncertainties"},
-        "model": [f.as_dict() for f in findings],
-        "paper": None if findings_paper is None else [f.as_dict() for f in findings_paper],
-    })  # fmt: skip
+    atomic_write_json(
+        out / "findings.json",
+        {
+            "pump_metrics": list(PUMP_METRICS),
+            "uncertainty": {
+                "method": UNCERTAINTY_METHOD,
+                "combination": "sum (worst case; errors of unknown sign)",
+                "mesh": mesh.source if mesh else MESH_NOT_ESTIMATED,
+                "paper": "exact: Table 3 gives no uncertainties",
+            },
+            "model": [f.as_dict() for f in findings],
+            "paper": None if findings_paper is None else [f.as_dict() for f in findings_paper],
+        },
+    )
     pv = plot_pv_groups(study, results, fig_dir)
-    act = plot_metrics_vs_activation(study, values, fig_dir / "metrics_vs_activation.png",
-                                     model_uncertainties(results, mesh, "LV"))  # fmt: skip
+    act = plot_metrics_vs_activation(
+        study, values, fig_dir / "metrics_vs_activation.png", model_uncertainties(results, mesh, "LV")
+    )
     rec = plot_recovery_vs_activation(study, values, fig_dir / "recovery_vs_activation.png", paper or None)
     try:
         stretch, notes = render_fiber_stretch(study, results, fig_dir)
@@ -230,12 +299,17 @@ def build_report(out: str | Path, mesh_file: str | Path | None = None) -> Path:
         f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{_e(study.name)} study</title>"
         f"<style>{_CSS}</style></head><body>",
         f"<h1>{_e(study.title or study.name)}</h1>",
-        f"<p>Study <b>{_e(study.name)}</b> ({_e(study.source)})" + (f", preset <b>{_e(study.preset)}</b>" if study.preset else "")
+        f"<p>Study <b>{_e(study.name)}</b> ({_e(study.source)})"
+        + (f", preset <b>{_e(study.preset)}</b>" if study.preset else "")
         + f"; heartpatch {_e(heartpatch.__version__)}; report built {_dt.datetime.now().isoformat(timespec='seconds')}.<br>"
         + ", ".join(f"{v} {k}" for k, v in counts.items() if v)
         + f"; variant wall time {total:.0f} s in total"
-        + (f", last run {run['wall_seconds']:.0f} s with {run.get('jobs')} jobs x {run.get('ranks_per_job')} ranks"
-           if run.get("wall_seconds") else "") + ".</p>",
+        + (
+            f", last run {run['wall_seconds']:.0f} s with {run.get('jobs')} jobs x {run.get('ranks_per_job')} ranks"
+            if run.get("wall_seconds")
+            else ""
+        )
+        + ".</p>",
         f"<p>{_e(study.description)}</p>" if study.description else "",
         "<h2>The paper's findings</h2>",
         "<p class='small'>Pump function = LV stroke volume and stroke work (both must agree); the same check is "
@@ -243,7 +317,8 @@ def build_report(out: str | Path, mesh_file: str | Path | None = None) -> Path:
         "absolute values differ, the findings are what should carry over.</p>",
         f"<p class='small'>{_e(UNCERTAINTY_NOTE)} Mesh part: "
         f"<b>{_e(mesh.source if mesh else MESH_NOT_ESTIMATED)}</b>"
-        + ("" if mesh else " (the uncertainties are the periodicity part alone, a lower bound)") + ".</p>",
+        + ("" if mesh else " (the uncertainties are the periodicity part alone, a lower bound)")
+        + ".</p>",
         _findings_table(findings, findings_paper),
         "<h2>Metrics (LV) and fractional recovery</h2>",
         "<p class='small'>FR = (X - X<sub>f</sub>) / (X<sub>h</sub> - X<sub>f</sub>) against each variant's "
@@ -255,8 +330,11 @@ def build_report(out: str | Path, mesh_file: str | Path | None = None) -> Path:
         "<h2>Pressure-volume loops</h2>",
         *[_img(p, out, study.groups.get(g, g)) for g, p in pv.items()],
         "<h2>Function and recovery against activation</h2>",
-        _img(act, out, "LV metrics against patch activation (error bars: the numerical uncertainty u, none where "
-                       "unknown)"),
+        _img(
+            act,
+            out,
+            "LV metrics against patch activation (error bars: the numerical uncertainty u, none where unknown)",
+        ),
         _img(rec, out, "fractional recovery against patch activation (this model; the paper's Table 3)"),
         f"<h2>Fiber stretch at t = {study.fiber_stretch_time:g} T</h2>",
         *[_img(p, out, study.variants[n].label) for n, p in stretch.items()],
@@ -265,7 +343,8 @@ def build_report(out: str | Path, mesh_file: str | Path | None = None) -> Path:
         _provenance_table(study, results),
         "<h2>Configuration</h2>",
         "<p class='small'>Resolved case of every variant: <code>study.json</code>; the study file as run"
-        + (f" (with preset {_e(study.preset)} applied to every variant)" if study.preset else "") + ":</p>",
+        + (f" (with preset {_e(study.preset)} applied to every variant)" if study.preset else "")
+        + ":</p>",
         f"<pre>{_e(study.text)}</pre>",
         "</body></html>",
     ]
@@ -281,8 +360,10 @@ def rebuild_and_summarise(out: str | Path, console, mesh_file: str | Path | None
     mesh = _mesh(out, mesh_file)
     counts = {s: sum(r.state == s for r in results.values()) for s in ("done", "failed", "outdated", "missing")}
     console.print(f"study [bold]{st.name}[/]: " + ", ".join(f"{v} {k}" for k, v in counts.items() if v))
-    console.print("[dim]uncertainties: last-cycle change of each metric, added for a difference; "
-                  f"{mesh.source if mesh else MESH_NOT_ESTIMATED}; the paper's table taken as exact[/]")  # fmt: skip
+    console.print(
+        "[dim]uncertainties: last-cycle change of each metric, added for a difference; "
+        f"{mesh.source if mesh else MESH_NOT_ESTIMATED}; the paper's table taken as exact[/]"
+    )
     findings, paper = study_findings(st, results, mesh)
     print_findings(findings, console, paper)
     console.print(f"report: {path}")
@@ -297,6 +378,7 @@ def print_findings(findings: list[Finding], console, paper: list[Finding] | None
         p = f" [dim](paper: {paper[i].verdict})[/]" if paper else ""
         margin = margin_text(f)
         margin = f"\n               rests on {margin}" if margin else ""
-        console.print(f"[{style[f.verdict]}]{f.verdict:>13}[/]  {f.statement}{p}{margin}"
-                      f"\n               [dim]{f.detail}[/]", highlight=False)  # fmt: skip
-
+        console.print(
+            f"[{style[f.verdict]}]{f.verdict:>13}[/]  {f.statement}{p}{margin}\n               [dim]{f.detail}[/]",
+            highlight=False,
+        )

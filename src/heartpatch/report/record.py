@@ -28,24 +28,34 @@ def study_record(out: str | Path, mesh_file: str | Path | None = None) -> dict:
     mesh = read_mesh_uncertainty(Path(mesh_file) if mesh_file else out / MESH_UNCERTAINTY_FILE)
     variants = {}
     for row in metrics_rows(study, results, mesh):
-        rec = {"state": row["state"], "cycles": row["cycles"], "periodicity_error": row["periodicity_error"],
-               "uncertainty": row["uncertainty"]}  # fmt: skip
+        rec = {
+            "state": row["state"],
+            "cycles": row["cycles"],
+            "periodicity_error": row["periodicity_error"],
+            "uncertainty": row["uncertainty"],
+        }
         if row["state"] == "done":
-            rec["metrics"] = {c: {k: {"value": row[f"{c.lower()}_{k}"], "uncertainty": row[f"u_{c.lower()}_{k}"]}
-                                  for k in METRICS} for c in CHAMBERS}  # fmt: skip
+            rec["metrics"] = {
+                c: {k: {"value": row[f"{c.lower()}_{k}"], "uncertainty": row[f"u_{c.lower()}_{k}"]} for k in METRICS}
+                for c in CHAMBERS
+            }
             rec["fr"] = {k: {"value": row[f"fr_{k}"], "uncertainty": row[f"u_fr_{k}"]} for k in METRICS}
         else:
             rec["message"] = row["message"]
         variants[row["variant"]] = rec
     findings, paper = study_findings(study, results, mesh)
     return {
-        "study": study.name, "preset": study.preset,
-        "uncertainty": {"method": UNCERTAINTY_METHOD, "mesh": mesh.source if mesh else MESH_NOT_ESTIMATED,
-                        "paper": "exact: Table 3 gives no uncertainties"},
+        "study": study.name,
+        "preset": study.preset,
+        "uncertainty": {
+            "method": UNCERTAINTY_METHOD,
+            "mesh": mesh.source if mesh else MESH_NOT_ESTIMATED,
+            "paper": "exact: Table 3 gives no uncertainties",
+        },
         "variants": variants,
         "findings": [f.as_dict() for f in findings],
         "findings_paper": None if paper is None else [f.as_dict() for f in paper],
-    }  # fmt: skip
+    }
 
 
 def findings_from_record(study: Study, record: dict, chamber: str = "LV") -> list[Finding]:

@@ -52,8 +52,9 @@ def collect_results(out: str | Path, study: Study) -> dict[str, VariantResult]:
         fail = failure_record(out, name)
         if rec is not None and rec.get("hash") == v.hash:
             run = variant_run(out, name)
-            results[name] = VariantResult(v, "done", run.read_metrics(), rec, path=run.path,
-                                          uncertainty=run.uncertainty())  # fmt: skip
+            results[name] = VariantResult(
+                v, "done", run.read_metrics(), rec, path=run.path, uncertainty=run.uncertainty()
+            )
         elif fail is not None and fail.get("hash") == v.hash:
             results[name] = VariantResult(v, "failed", message=fail.get("message", ""), record=fail)
         elif rec is not None:
@@ -61,4 +62,3 @@ def collect_results(out: str | Path, study: Study) -> dict[str, VariantResult]:
         else:
             results[name] = VariantResult(v, "missing", message="not computed")
     return results
-

@@ -95,15 +95,19 @@ def read_mesh_uncertainty(path: str | Path) -> MeshUncertainty | None:
     variants = data.get("variants", {})
     if not isinstance(variants, dict):
         raise ConfigError(f"{path}: 'variants' must be a table of variant names")
-    return MeshUncertainty(data["source"], _chamber_table(data.get("default", {}), f"{path.name}: default"),
-                           {n: _chamber_table(t, f"{path.name}: variants.{n}") for n, t in variants.items()})  # fmt: skip
+    return MeshUncertainty(
+        data["source"],
+        _chamber_table(data.get("default", {}), f"{path.name}: default"),
+        {n: _chamber_table(t, f"{path.name}: variants.{n}") for n, t in variants.items()},
+    )
 
 
 # ---------------------------------------------------------------------------------------------------------------
 # per-variant uncertainties
 # ---------------------------------------------------------------------------------------------------------------
-def total_uncertainty(periodic: dict | None, name: str, chamber: str, mesh: MeshUncertainty | None
-                      ) -> dict[str, float | None]:  # fmt: skip
+def total_uncertainty(
+    periodic: dict | None, name: str, chamber: str, mesh: MeshUncertainty | None
+) -> dict[str, float | None]:
     """metric -> u of one chamber: the periodicity part (None if unknown) plus the mesh part where the table
     gives one (a metric without a mesh entry keeps its periodicity part alone: mesh error not estimated)."""
     out = {}
@@ -114,11 +118,15 @@ def total_uncertainty(periodic: dict | None, name: str, chamber: str, mesh: Mesh
     return out
 
 
-def model_uncertainties(results: dict, mesh: MeshUncertainty | None = None, chamber: str = "LV"
-                        ) -> dict[str, dict[str, float | None]]:  # fmt: skip
+def model_uncertainties(
+    results: dict, mesh: MeshUncertainty | None = None, chamber: str = "LV"
+) -> dict[str, dict[str, float | None]]:
     """name -> metric -> u of ``chamber`` of the finished variants (:class:`heartpatch.report.VariantResult`)."""
-    return {n: total_uncertainty(r.periodic_uncertainty(chamber), n, chamber, mesh)
-            for n, r in results.items() if r.state == "done"}  # fmt: skip
+    return {
+        n: total_uncertainty(r.periodic_uncertainty(chamber), n, chamber, mesh)
+        for n, r in results.items()
+        if r.state == "done"
+    }
 
 
 def uncertainty_status(result) -> str:
@@ -182,7 +190,7 @@ class Comparison:
 
     @property
     def state(self) -> str:
-        """"supports" (d > u), "contradicts" (d < -u) or "unresolved" (|d| <= u, or u unknown)."""
+        """ "supports" (d > u), "contradicts" (d < -u) or "unresolved" (|d| <= u, or u unknown)."""
         u = self.u
         if u is None or abs(self.diff) <= u:
             return "unresolved"
@@ -198,9 +206,18 @@ class Comparison:
         return (t, d / scale)
 
     def as_dict(self) -> dict:
-        return {"comparison": self.what, "metric": self.metric, "a": self.a, "b": self.b, "expect": self.expect,
-                "difference": self.diff, "uncertainty": self.u, "u_a": self.u_a, "u_b": self.u_b,
-                "state": self.state}  # fmt: skip
+        return {
+            "comparison": self.what,
+            "metric": self.metric,
+            "a": self.a,
+            "b": self.b,
+            "expect": self.expect,
+            "difference": self.diff,
+            "uncertainty": self.u,
+            "u_a": self.u_a,
+            "u_b": self.u_b,
+            "state": self.state,
+        }
 
 
 def verdict(comparisons: list[Comparison]) -> tuple[str, Comparison | None]:

@@ -57,8 +57,9 @@ def geodesic_disc_rule(
 
     def rhs(y):
         eta, _, ang = y
-        return np.array([np.cos(ang) / m(eta), np.sin(ang) / (a * np.sin(eta)),
-                         -np.sin(ang) * np.cos(eta) / (m(eta) * np.sin(eta))])
+        return np.array(
+            [np.cos(ang) / m(eta), np.sin(ang) / (a * np.sin(eta)), -np.sin(ang) * np.cos(eta) / (m(eta) * np.sin(eta))]
+        )
 
     y = np.array([np.full(n_psi, eta0), np.full(n_psi, phi0), psi])
     grid = [y.copy()]
@@ -76,7 +77,8 @@ def geodesic_disc_rule(
     P00, P10 = X[:-1], X[1:]
     P01, P11 = np.roll(X[:-1], -1, axis=1), np.roll(X[1:], -1, axis=1)
     area = 0.5 * np.linalg.norm(np.cross(P10 - P00, P11 - P00), axis=-1) + 0.5 * np.linalg.norm(
-        np.cross(P11 - P00, P01 - P00), axis=-1)
+        np.cross(P11 - P00, P01 - P00), axis=-1
+    )
     # evaluate at quad centres (parameter midpoints)
     eta_c = 0.25 * (eta[:-1] + eta[1:] + np.roll(eta[:-1], -1, 1) + np.roll(eta[1:], -1, 1))
     phis = np.unwrap(phi, axis=1)
@@ -89,8 +91,12 @@ def geodesic_disc_rule(
     normals = np.stack([points[..., 0] / a**2, points[..., 1] / a**2, points[..., 2] / c**2], -1)
     normals /= np.linalg.norm(normals, axis=-1, keepdims=True)
     return GeodesicDiscRule(
-        s=s_c.ravel(), points=points.reshape(-1, 3), normals=normals.reshape(-1, 3),
-        kappa1=(a * c / mc**3).ravel(), kappa2=(c / (a * mc)).ravel(), weights=area.ravel(),
+        s=s_c.ravel(),
+        points=points.reshape(-1, 3),
+        normals=normals.reshape(-1, 3),
+        kappa1=(a * c / mc**3).ravel(),
+        kappa2=(c / (a * mc)).ravel(),
+        weights=area.ravel(),
     )
 
 
@@ -112,7 +118,12 @@ def _ray_spheroid(p: np.ndarray, v: np.ndarray, a: float, c: float) -> np.ndarra
 
 
 def reference_infarct_volumes(
-    a_endo: float, c_endo: float, a_epi: float, c_epi: float, centre: np.ndarray, infarct: InfarctSpec,
+    a_endo: float,
+    c_endo: float,
+    a_epi: float,
+    c_epi: float,
+    centre: np.ndarray,
+    infarct: InfarctSpec,
 ) -> dict[str, float]:
     """Exact infarct volumes [mm^3] on a spheroidal LV shell, geodesic mode (verification reference).
 
@@ -127,12 +138,20 @@ def reference_infarct_volumes(
     column = (T - H * T**2 / 2 + K * T**3 / 3) * rule.weights
     phi = fibrosis_profile(rule.s, infarct.core_radius, infarct.border_radius)
     core = rule.s < infarct.core_radius
-    return {"core": float(column[core].sum()), "border_zone": float(column[~core].sum()),
-            "fibrotic": float((phi * column).sum())}
+    return {
+        "core": float(column[core].sum()),
+        "border_zone": float(column[~core].sum()),
+        "fibrotic": float((phi * column).sum()),
+    }
 
 
 def reference_thinning_volume(
-    a_endo: float, c_endo: float, a_epi: float, c_epi: float, centre: np.ndarray, infarct: InfarctSpec,
+    a_endo: float,
+    c_endo: float,
+    a_epi: float,
+    c_epi: float,
+    centre: np.ndarray,
+    infarct: InfarctSpec,
     fraction: float = 0.378,
 ) -> float:
     """Exact cavity-volume gain [mm^3] of :func:`heartpatch.tissue.surgery.thin_infarct` on a spheroidal LV.
@@ -170,7 +189,13 @@ def flat_lens_volume(thickness: float, radius: float) -> float:
 
 
 def reference_capsule_volumes(
-    a_endo: float, c_endo: float, a_epi: float, c_epi: float, base: float, centre: np.ndarray, infarct: InfarctSpec,
+    a_endo: float,
+    c_endo: float,
+    a_epi: float,
+    c_epi: float,
+    base: float,
+    centre: np.ndarray,
+    infarct: InfarctSpec,
     spacing: float = 0.35,
 ) -> dict[str, float]:
     """Infarct volumes [mm^3] on a spheroidal LV shell, Euclidean mode, by midpoint quadrature on a grid.
@@ -193,8 +218,11 @@ def reference_capsule_volumes(
     for xv in axes[0]:
         Y, Z = np.meshgrid(axes[1], axes[2], indexing="ij")
         P = np.column_stack([np.full(Y.size, xv), Y.ravel(), Z.ravel()])
-        inside = (np.sum((P[:, :2] / a_epi) ** 2, 1) + (P[:, 2] / c_epi) ** 2 <= 1) & (
-            np.sum((P[:, :2] / a_endo) ** 2, 1) + (P[:, 2] / c_endo) ** 2 >= 1) & (P[:, 2] <= base)
+        inside = (
+            (np.sum((P[:, :2] / a_epi) ** 2, 1) + (P[:, 2] / c_epi) ** 2 <= 1)
+            & (np.sum((P[:, :2] / a_endo) ** 2, 1) + (P[:, 2] / c_endo) ** 2 >= 1)
+            & (P[:, 2] <= base)
+        )
         P = P[inside]
         ab = B - A
         t = np.clip((P - A) @ ab / (ab @ ab), 0, 1)

@@ -66,8 +66,16 @@ from heartpatch.fields import set_cell_values, set_cellwise_nodal_values, set_no
 from heartpatch.geometry import Geometry
 from heartpatch.microstructure import Microstructure
 from heartpatch.tissue.wall import (
-    MAX_CENTRE_OFFSET, MYOCARDIUM, PATCH, WallPoint, check_inside_heart, default_infarct_centre, gather_mesh,
-    locate_on_lv_wall, require_facet_tags, wall_distance,
+    MAX_CENTRE_OFFSET,
+    MYOCARDIUM,
+    PATCH,
+    WallPoint,
+    check_inside_heart,
+    default_infarct_centre,
+    gather_mesh,
+    locate_on_lv_wall,
+    require_facet_tags,
+    wall_distance,
 )
 
 HEALTHY, BORDER_ZONE, CORE, PATCH_REGION = 0, 1, 2, 3
@@ -209,8 +217,9 @@ def build_tissue(
             + "; use patch.kind = 'surface' or the geometry without the layer"
         )
     if patch is not None and patch.kind == "surface" and not patch_cells.any():
-        raise _missing_cell_tag(geometry, "PATCH", "the surface-patch layer; build it with "
-                                "heartpatch.tissue.add_surface_patch")
+        raise _missing_cell_tag(
+            geometry, "PATCH", "the surface-patch layer; build it with heartpatch.tissue.add_surface_patch"
+        )
 
     n_nodes = len(arrays.points)
     wp = None

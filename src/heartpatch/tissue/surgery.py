@@ -36,12 +36,25 @@ from heartpatch.errors import ConfigError, MeshError
 from heartpatch.fields import cell_values, nodal_values, set_cell_values, set_nodal_values
 from heartpatch.geometry import Geometry, check_tetrahedra
 from heartpatch.meshkit import (
-    face_keys, gather_points_and_cells, geodesic_distance, project_to_surface, signed_volumes, vertex_normals,
+    face_keys,
+    gather_points_and_cells,
+    geodesic_distance,
+    project_to_surface,
+    signed_volumes,
+    vertex_normals,
 )
 from heartpatch.microstructure import REGION_LV, Microstructure, function_spaces
 from heartpatch.tissue.wall import (
-    MYOCARDIUM, PATCH, MeshArrays, check_inside_heart, default_infarct_centre, gather_mesh, locate_on_lv_wall,
-    myocardial_epicardium, require_facet_tags, wall_distance,
+    MYOCARDIUM,
+    PATCH,
+    MeshArrays,
+    check_inside_heart,
+    default_infarct_centre,
+    gather_mesh,
+    locate_on_lv_wall,
+    myocardial_epicardium,
+    require_facet_tags,
+    wall_distance,
 )
 
 
@@ -96,8 +109,13 @@ def derived_geometry(
     blob = json.dumps([geometry.mesh_hash, operation, settings], sort_keys=True, default=float)
     mesh_hash = hashlib.sha256(blob.encode()).hexdigest()
     return dataclasses.replace(
-        geometry, mesh=mesh, facet_tags=facet_tags, cell_tags=cell_tags, parameters=parameters,
-        mesh_hash=mesh_hash, **changes,
+        geometry,
+        mesh=mesh,
+        facet_tags=facet_tags,
+        cell_tags=cell_tags,
+        parameters=parameters,
+        mesh_hash=mesh_hash,
+        **changes,
     )
 
 
@@ -201,8 +219,13 @@ def thin_infarct(geometry: Geometry, infarct: InfarctSpec, fraction: float = 0.3
     if bad.any():
         raise MeshError(f"thinning inverted {int(bad.sum())} elements; reduce the thinning fraction or refine the mesh")
     thinned = dataclasses.replace(arrays, points=new_points)
-    settings = {"fraction": fraction, "centre": [float(c) for c in centre], "core_radius": infarct.core_radius,
-                "border_radius": infarct.border_radius, "distance": infarct.distance}
+    settings = {
+        "fraction": fraction,
+        "centre": [float(c) for c in centre],
+        "core_radius": infarct.core_radius,
+        "border_radius": infarct.border_radius,
+        "distance": infarct.distance,
+    }
     return derived_geometry(geometry, thinned, "thinning", settings)
 
 
@@ -229,11 +252,13 @@ def _split_prisms(bottom: np.ndarray, top: np.ndarray, keys: np.ndarray) -> np.n
     b, t = bottom[r, order], top[r, order]
     a0, b0, c0 = b.T
     a1, b1, c1 = t.T
-    tets = np.concatenate([
-        np.stack([a0, b0, c0, c1], axis=1),
-        np.stack([a0, b0, c1, b1], axis=1),
-        np.stack([a0, b1, c1, a1], axis=1),
-    ])
+    tets = np.concatenate(
+        [
+            np.stack([a0, b0, c0, c1], axis=1),
+            np.stack([a0, b0, c1, b1], axis=1),
+            np.stack([a0, b1, c1, a1], axis=1),
+        ]
+    )
     s = np.sort(tets, axis=1)
     distinct = np.all(s[:, 1:] != s[:, :-1], axis=1)
     return tets[distinct]
@@ -300,8 +325,10 @@ def add_surface_patch(
     g = geodesic_distance(x, epi, wp.epi, stop=radius + 2.0 * edge)
     base_nodes = arrays.nodes_tagged(markers, "BASE")
     if np.any(g[base_nodes] < radius):
-        raise ConfigError(f"patch.radius = {radius:g} mm reaches the base (valve plane); move the patch centre "
-                          "towards the apex or reduce the radius")
+        raise ConfigError(
+            f"patch.radius = {radius:g} mm reaches the base (valve plane); move the patch centre "
+            "towards the apex or reduce the radius"
+        )
     h = np.where(np.isfinite(g), lens_thickness(np.where(np.isfinite(g), g, radius), thickness, radius), 0.0)
     lifted = h >= min_height
     extruded = epi[lifted[epi].any(axis=1)]
@@ -319,8 +346,8 @@ def add_surface_patch(
         heights = h[v] * np.arange(1, nv + 1) / nv
         ids = np.arange(next_id, next_id + nv)
         new_points.append(x[v] + heights[:, None] * normals[v])
-        stack[v, 1:nv + 1] = ids
-        stack[v, nv + 1:] = ids[-1]
+        stack[v, 1 : nv + 1] = ids
+        stack[v, nv + 1 :] = ids[-1]
         next_id += nv
     points = np.concatenate(new_points)
 
@@ -352,8 +379,13 @@ def add_surface_patch(
 
     landmarks = dict(getattr(geometry, "landmarks", {}) or {})
     landmarks["patch_centre"] = [float(c) for c in wp.epi]
-    settings = {"centre": [float(c) for c in centre], "thickness": thickness, "radius": radius,
-                "layers": layers, "min_height": min_height}
+    settings = {
+        "centre": [float(c) for c in centre],
+        "thickness": thickness,
+        "radius": radius,
+        "layers": layers,
+        "min_height": min_height,
+    }
     return derived_geometry(geometry, merged, "surface_patch", settings, cell_markers=cell_markers, landmarks=landmarks)
 
 
@@ -421,7 +453,12 @@ def surface_patch_microstructure(geometry: Geometry, microstructure: Microstruct
         e_c = tangent(proj.interpolate(epi, values["e_c"]))
         e_l = np.cross(n, e_c)
         layer_values = {
-            "e_f": e_f, "e_s": n, "e_n": np.cross(e_f, n), "e_c": e_c, "e_l": e_l, "e_t": n,
+            "e_f": e_f,
+            "e_s": n,
+            "e_n": np.cross(e_f, n),
+            "e_c": e_c,
+            "e_l": e_l,
+            "e_t": n,
             "alpha": np.degrees(np.arctan2(np.einsum("ij,ij->i", e_f, e_l), np.einsum("ij,ij->i", e_f, e_c))),
             "transmural": np.ones(len(layer)),
             "apex_base": proj.interpolate(epi, values["apex_base"]),

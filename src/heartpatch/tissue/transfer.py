@@ -38,7 +38,11 @@ from heartpatch.fields import cell_values, nodal_values, set_cell_values, set_no
 from heartpatch.geometry import Geometry
 from heartpatch.meshkit import gather_points_and_cells, project_to_surface, vertex_normals
 from heartpatch.microstructure import (
-    REGION_LV, LaplaceCoordinates, Microstructure, evaluate_fibers, function_spaces,
+    REGION_LV,
+    LaplaceCoordinates,
+    Microstructure,
+    evaluate_fibers,
+    function_spaces,
 )
 from heartpatch.tissue.wall import PATCH, gather_mesh, myocardial_epicardium
 
@@ -97,8 +101,9 @@ def transfer_cellwise(
     d2 = np.linalg.norm(a[:, :, None, :] - b[:, None, :, :], axis=3)  # (m, q_dst, q_src)
     pick = np.argmin(d2, axis=2)
     gap = np.take_along_axis(d2, pick[:, :, None], axis=2)[:, :, 0]
-    n_src = comm.allreduce(int(len(np.unique(which[cells[cells < dst_mesh.topology.index_map(3).size_local]]))),
-                           op=MPI.SUM)
+    n_src = comm.allreduce(
+        int(len(np.unique(which[cells[cells < dst_mesh.topology.index_map(3).size_local]]))), op=MPI.SUM
+    )
     if n_src != len(sp):
         raise MeshError(f"transfer_cellwise: {n_src} of the {len(sp)} source cells found in the target mesh")
     if len(cells) and gap.max() > tol * scale:
@@ -134,9 +139,7 @@ def _rule_at(coords: LaplaceCoordinates, points: np.ndarray, angles, comm: MPI.C
     return {k: v[start : start + len(points)] for k, v in out.items()}
 
 
-def surface_patch_fibers(
-    geometry: Geometry, reference: Microstructure, coords: LaplaceCoordinates
-) -> Microstructure:
+def surface_patch_fibers(geometry: Geometry, reference: Microstructure, coords: LaplaceCoordinates) -> Microstructure:
     """The microstructure of a surface-patch heart, cell by cell from its reference heart (module docstring).
 
     Parameters
@@ -151,8 +154,10 @@ def surface_patch_fibers(
     """
     space = reference.space
     if space == "P1":
-        raise ConfigError("surface_patch_fibers transfers cell-local fibres ('Q<n>', 'DG0'); for 'P1' use "
-                          "surface_patch_microstructure")  # fmt: skip
+        raise ConfigError(
+            "surface_patch_fibers transfers cell-local fibres ('Q<n>', 'DG0'); for 'P1' use "
+            "surface_patch_microstructure"
+        )
     mesh = geometry.mesh
     V, S = function_spaces(mesh, space)
     values, matched = transfer_cellwise({k: getattr(reference, k) for k in _CELLWISE}, V)
@@ -179,9 +184,15 @@ def surface_patch_fibers(
 
         e_f, e_c = tangent(rule["e_f"]), tangent(rule["e_c"])
         e_l = np.cross(n, e_c)
-        layer = {"e_f": e_f, "e_s": n, "e_n": np.cross(e_f, n), "e_c": e_c, "e_l": e_l, "e_t": n,
-                 "alpha": np.degrees(np.arctan2(np.einsum("ij,ij->i", e_f, e_l),
-                                                np.einsum("ij,ij->i", e_f, e_c)))[:, None]}  # fmt: skip
+        layer = {
+            "e_f": e_f,
+            "e_s": n,
+            "e_n": np.cross(e_f, n),
+            "e_c": e_c,
+            "e_l": e_l,
+            "e_t": n,
+            "alpha": np.degrees(np.arctan2(np.einsum("ij,ij->i", e_f, e_l), np.einsum("ij,ij->i", e_f, e_c)))[:, None],
+        }
         rows = V.dofmap.list[layer_cells].ravel()
         for k, v in layer.items():
             values[k][rows] = v.reshape(len(rows), -1)

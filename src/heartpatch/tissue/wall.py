@@ -28,8 +28,15 @@ import dolfinx
 from heartpatch.errors import ConfigError, MissingTagError
 from heartpatch.geometry import CELL_MARKERS, Geometry
 from heartpatch.meshkit import (
-    TET_FACES, face_keys, gather_points_and_cells, geodesic_distance, global_node_numbers, orient_away,
-    project_to_surface, ray_first_hit, vertex_normals,
+    TET_FACES,
+    face_keys,
+    gather_points_and_cells,
+    geodesic_distance,
+    global_node_numbers,
+    orient_away,
+    project_to_surface,
+    ray_first_hit,
+    vertex_normals,
 )
 
 MYOCARDIUM = CELL_MARKERS["MYOCARDIUM"]
@@ -208,8 +215,9 @@ def locate_on_lv_wall(
     if t_rv < t_lv:
         raise ConfigError(f"{where} lies on the RV wall; the infarct must be on the LV wall (SPEC 4)")
     if not math.isfinite(t_lv):
-        raise ConfigError(f"{where}: the wall normal through it does not reach the LV endocardium; "
-                          "choose a point on the LV free wall")
+        raise ConfigError(
+            f"{where}: the wall normal through it does not reach the LV endocardium; choose a point on the LV free wall"
+        )
     return WallPoint(epi=foot, normal=normal, thickness=t_lv, endo=foot - t_lv * normal)
 
 
