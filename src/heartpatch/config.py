@@ -34,13 +34,27 @@ class GeometryConfig(Section):
     ``"file"`` a user's mesh (``path``; gmsh .msh, XDMF or VTU with LV_ENDO/RV_ENDO/EPI/BASE tags).
     ``parameters`` overrides geometry parameters by name (mm), e.g. ``{ rv_wall = 6.0 }`` (see
     :class:`heartpatch.geometry.BiVParameters` / ``LVParameters``; checked by :mod:`heartpatch.validation`).
+
+    ``resolution = "graded"``: elements of ``infarct_size`` mm (default 2, the paper's 1.3-1.9 mm) within
+    ``graded_radius`` mm of ``refine_centre`` (default: the default infarct border zone and surface patch plus
+    5 mm), growing to ``remote_size`` (default: the "default" resolution's size) over ``grading_distance`` mm
+    (:class:`heartpatch.geometry.Grading`). ``refine_centre`` defaults to the default infarct centre; a case
+    whose ``[infarct]`` has a ``centre`` sets ``refine_centre`` to the same point (checked before a run). The
+    mesh depends on ``[geometry]`` only, so a study's healthy, fibrotic and transmural variants share it.
     """
 
     kind: Literal["biv", "lv", "file"] = "biv"
-    resolution: Literal["coarse", "default", "fine"] = "default"
+    resolution: Literal["coarse", "default", "fine", "graded"] = "default"
     path: Path | None = None
     parameters: dict[str, float] = Field(default_factory=dict)
     markers: dict[str, int] | None = None
+    infarct_size: float | None = Field(None, gt=0.0, description="mm, graded mesh: size over the infarct")
+    remote_size: float | None = Field(None, gt=0.0, description="mm, graded mesh: size away from it")
+    graded_radius: float | None = Field(None, gt=0.0, description="mm, graded mesh: radius of the refined ball")
+    grading_distance: float | None = Field(None, gt=0.0, description="mm, graded mesh: from fine to remote size")
+    refine_centre: tuple[float, float, float] | None = Field(
+        None, description="mm, graded mesh: centre of the refined ball (default: the default infarct centre)"
+    )
 
     @model_validator(mode="after")
     def _path_for_file(self):
@@ -49,6 +63,29 @@ class GeometryConfig(Section):
         if self.kind == "file" and not Path(self.path).exists():
             raise ValueError(f"geometry.path: file not found: {self.path}")
         return self
+
+    @model_validator(mode="after")
+    def _grading_keys(self):
+        given = sorted(k for k, v in self.grading_options().items() if v is not None)
+        if given and (self.resolution != "graded" or self.kind == "file"):
+            raise ValueError(
+                f"geometry.{given[0]} applies to resolution = 'graded' of the built-in hearts only (this case has "
+                f"kind = '{self.kind}', resolution = '{self.resolution}'); set resolution = 'graded' or remove "
+                + ", ".join(given)
+            )
+        if self.resolution == "graded" and self.kind == "file":
+            raise ValueError("geometry.resolution = 'graded' applies to the built-in hearts (kind = 'biv' or 'lv')")
+        if None not in (self.infarct_size, self.remote_size) and self.infarct_size > self.remote_size:
+            raise ValueError(
+                f"geometry.infarct_size = {self.infarct_size:g} mm must not exceed geometry.remote_size = "
+                f"{self.remote_size:g} mm (the mesh is refined over the infarct, coarser elsewhere)"
+            )
+        return self
+
+    def grading_options(self) -> dict[str, Any]:
+        """The graded-mesh keys as given (None: the default), named as :class:`heartpatch.geometry.Grading`."""
+        names = ("infarct_size", "remote_size", "graded_radius", "grading_distance", "refine_centre")
+        return {name: getattr(self, name) for name in names}
 
 
 class FiberConfig(Section):

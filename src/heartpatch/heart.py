@@ -62,7 +62,7 @@ def build_geometry(cfg: GeometryConfig, comm=MPI.COMM_WORLD, cache_dir=None):
                          f"{cfg.kind} parameter")  # fmt: skip
     params = cls(**cfg.parameters)
     builder = biv_ellipsoid if cfg.kind == "biv" else lv_ellipsoid
-    return builder(params, resolution=cfg.resolution, comm=comm, cache_dir=cache_dir)
+    return builder(params, resolution=cfg.resolution, comm=comm, cache_dir=cache_dir, grading=cfg.grading_options())
 
 
 def build_microstructure(geometry, cfg: FiberConfig, quadrature_degree: int = 4):

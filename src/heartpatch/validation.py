@@ -281,7 +281,7 @@ def check_geometry(case: CaseConfig):
         params = cls.from_overrides(geo.parameters)
     except ConfigError as exc:
         raise ConfigError(f"geometry.parameters: {exc}") from None
-    return params, g.geometry_hash(geo.kind, params, geo.resolution)
+    return params, g.geometry_hash(geo.kind, params, geo.resolution, geo.grading_options())
 
 
 def check_purpose(case: CaseConfig, purpose: str) -> None:
@@ -343,8 +343,35 @@ def _default_centre(params) -> np.ndarray:
     return np.asarray(marks["lv_free_wall_mid"], dtype=float)
 
 
+def check_grading(case: CaseConfig, params) -> None:
+    """A graded mesh refines around the case's infarct: ``geometry.refine_centre`` (default: the default infarct
+    centre) on the LV free wall and within :data:`MAX_CENTRE_OFFSET` of ``infarct.centre`` (its default too).
+
+    The mesh depends on ``[geometry]`` only (so a study's healthy variant, without ``[infarct]``, shares its
+    fibrotic variants' mesh); a case that moves the infarct therefore moves the refinement with it explicitly.
+    """
+    geo = case.geometry
+    if geo.resolution != "graded":
+        return
+    refine = _default_centre(params) if geo.refine_centre is None else np.asarray(geo.refine_centre, dtype=float)
+    if geo.refine_centre is not None:
+        _on_lv_epicardium(params, refine, "geometry.refine_centre")
+    if case.infarct is None:
+        return
+    centre = _default_centre(params) if case.infarct.centre is None else np.asarray(case.infarct.centre, dtype=float)
+    gap = float(np.linalg.norm(refine - centre))
+    if gap > MAX_CENTRE_OFFSET:
+        where = "[" + ", ".join(f"{c:.1f}" for c in centre) + "]"
+        raise ConfigError(
+            f"geometry.refine_centre (the graded mesh's refined region) is {gap:.1f} mm from the infarct centre "
+            f"{where} mm; set geometry.refine_centre = {where} (in a study: in the base [geometry], so every "
+            "variant, the healthy one too, shares the mesh)"
+        )
+
+
 def check_tissue_analytic(case: CaseConfig, params) -> None:
     """Infarct and patch on a built-in heart: the centre on the LV free wall, the regions clear of the base."""
+    check_grading(case, params)
     inf, patch = case.infarct, case.patch
     if inf is None:
         return

@@ -3,18 +3,20 @@
 The package's public interface; the parts live in
 
 * :mod:`~heartpatch.geometry.model`: :class:`Geometry` (a tagged mesh), the parameter sets
-  :class:`BiVParameters` / :class:`LVParameters`, mesh sizes and content hashes, the tag conventions;
+  :class:`BiVParameters` / :class:`LVParameters`, mesh sizes, :class:`Grading` (graded meshes) and content hashes, the tag conventions;
 * :mod:`~heartpatch.geometry.idealized`: gmsh generation of the idealized hearts and their landmarks;
 * :mod:`~heartpatch.geometry.cache`: the mesh cache (``$HEARTPATCH_CACHE/meshes/<hash>/``, atomic writes);
 * :mod:`~heartpatch.geometry.io`: geometry directories (XDMF + JSON), user meshes, their landmarks;
-* :mod:`~heartpatch.geometry.checks`: oriented surfaces, cavity volumes, mesh validity/quality, summary.
+* :mod:`~heartpatch.geometry.checks`: oriented surfaces, cavity volumes, mesh validity/quality, element
+  sizes in and outside a ball (:func:`element_sizes`), summary.
 
 See :mod:`heartpatch.geometry.model` for the coordinate and tag conventions every module shares.
 """
 
 from heartpatch.geometry.cache import default_cache_dir
 from heartpatch.geometry.checks import (
-    MeshReport, cavity_volume, check_mesh, check_tetrahedra, p2_dofs, summary, surface_triangles, validate_mesh,
+    ElementSizes, MeshReport, cavity_volume, check_mesh, check_tetrahedra, element_sizes, p2_dofs, summary,
+    surface_triangles, validate_mesh,
 )
 from heartpatch.geometry.idealized import biv_ellipsoid, biv_landmarks, lv_ellipsoid, lv_landmarks
 from heartpatch.geometry.io import (
@@ -22,13 +24,14 @@ from heartpatch.geometry.io import (
 )
 from heartpatch.geometry.model import (
     CELL_MARKERS, GENERATOR_VERSION, MARKERS, MESH_SIZE_FACTOR, PARAMETER_CLASSES, RESOLUTIONS, BiVParameters,
-    Ellipsoid, Geometry, LVParameters, file_hash, geometry_hash, mesh_size,
+    Ellipsoid, Geometry, Grading, LVParameters, file_hash, geometry_hash, mesh_size, resolve_grading,
 )
 
 __all__ = [
     "CELL_MARKERS", "GENERATOR_VERSION", "MARKERS", "MESH_FILE", "MESH_SIZE_FACTOR", "METADATA_FILE",
-    "PARAMETER_CLASSES", "RESOLUTIONS", "BiVParameters", "Ellipsoid", "Geometry", "LVParameters", "MeshReport",
-    "biv_ellipsoid", "biv_landmarks", "cavity_volume", "check_mesh", "check_tetrahedra", "default_cache_dir",
-    "file_hash", "geometry_hash", "landmarks_from_surfaces", "load_mesh", "lv_ellipsoid", "lv_landmarks",
-    "mesh_size", "p2_dofs", "read_geometry", "summary", "surface_triangles", "validate_mesh", "write_geometry",
+    "PARAMETER_CLASSES", "RESOLUTIONS", "BiVParameters", "Ellipsoid", "ElementSizes", "Geometry", "Grading",
+    "LVParameters", "MeshReport", "biv_ellipsoid", "biv_landmarks", "cavity_volume", "check_mesh",
+    "check_tetrahedra", "default_cache_dir", "element_sizes", "file_hash", "geometry_hash",
+    "landmarks_from_surfaces", "load_mesh", "lv_ellipsoid", "lv_landmarks", "mesh_size", "p2_dofs",
+    "read_geometry", "resolve_grading", "summary", "surface_triangles", "validate_mesh", "write_geometry",
 ]

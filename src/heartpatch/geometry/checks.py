@@ -172,6 +172,68 @@ def validate_mesh(mesh, source: str) -> MeshReport:
 
 
 # ----------------------------------------------------------------------------------------------------------
+# Element sizes
+# ----------------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ElementSizes:
+    """Element sizes (mm) of the cells inside a ball and outside a larger one.
+
+    A cell's size is the mean length of its six edges; a cell is inside when its centroid lies within
+    ``radius`` of ``centre`` and outside when it lies beyond ``outside_radius``. NaN where no cell qualifies.
+    """
+
+    radius: float
+    outside_radius: float
+    n_inside: int
+    n_outside: int
+    inside_median: float
+    inside_max: float
+    outside_median: float
+    outside_min: float
+
+    @property
+    def ratio(self) -> float:
+        """outside_median / inside_median: 1 for a uniform mesh, remote/infarct size for a graded one."""
+        return self.outside_median / self.inside_median
+
+    def to_dict(self) -> dict[str, float]:
+        return {**{k: getattr(self, k) for k in self.__dataclass_fields__}, "ratio": self.ratio}
+
+
+def cell_sizes(X: np.ndarray, T: np.ndarray) -> np.ndarray:
+    """Mean edge length of each tetrahedron (mm), shape (m,)."""
+    pairs = ((0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3))
+    return np.mean([np.linalg.norm(X[T[:, i]] - X[T[:, j]], axis=1) for i, j in pairs], axis=0)
+
+
+def element_sizes(geometry: Geometry, centre, radius: float, outside_radius: float | None = None) -> ElementSizes:
+    """Sizes of the cells within ``radius`` of ``centre`` and beyond ``outside_radius`` (default ``radius``).
+
+    E.g. ``element_sizes(g, g.landmarks["lv_free_wall_mid"], 15.0, 60.0)``: the infarct core versus the remote
+    myocardium of a graded mesh. The whole distributed mesh counts (gathered on rank 0); the result on every rank.
+    """
+    mesh = geometry.mesh
+    outside_radius = float(radius if outside_radius is None else outside_radius)
+    X, T = gather_points_and_cells(mesh, root=0)
+    result = None
+    if mesh.comm.rank == 0:
+        size = cell_sizes(X, T)
+        r = np.linalg.norm(X[T].mean(axis=1) - np.asarray(centre, dtype=float), axis=1)
+        a, b = size[r <= radius], size[r > outside_radius]
+
+        def stat(v, fn):
+            return float(fn(v)) if len(v) else math.nan
+
+        result = ElementSizes(
+            float(radius), outside_radius, int(len(a)), int(len(b)), stat(a, np.median), stat(a, np.max),
+            stat(b, np.median), stat(b, np.min),
+        )  # fmt: skip
+    return mesh.comm.bcast(result, root=0)
+
+
+# ----------------------------------------------------------------------------------------------------------
 # Summary
 # ----------------------------------------------------------------------------------------------------------
 

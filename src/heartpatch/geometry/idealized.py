@@ -5,7 +5,10 @@ The idealized BiV is built from four truncated ellipsoids with gmsh/OpenCASCADE:
     RV cavity  = E_rv_endo \\ E_lv_epi                      (so the septum is LV wall)
     myocardium = (E_lv_epi U E_rv_epi) \\ (E_lv_endo U RV cavity),  kept for z < 0.
 
-Generated meshes are cached by a content hash of (kind, parameters, resolution)
+A ``"graded"`` mesh is fine (``infarct_size``) around the infarct centre and coarse elsewhere, by a gmsh
+background size field (:class:`heartpatch.geometry.model.Grading`, :func:`_generate_graded`).
+
+Generated meshes are cached by a content hash of (kind, parameters, resolution, grading)
 (:func:`heartpatch.geometry.model.geometry_hash`, :mod:`heartpatch.geometry.cache`).
 """
 
@@ -15,6 +18,7 @@ import heartpatch  # noqa: F401  (orders MPI before petsc4py/dolfinx)
 
 import contextlib
 import math
+from collections.abc import Mapping
 from pathlib import Path
 
 import dolfinx.io.gmsh
@@ -25,8 +29,8 @@ from heartpatch.errors import ConfigError, HeartpatchError, MeshError
 import heartpatch.geometry.cache as cache
 from heartpatch.geometry.io import cell_partitioner, gmsh_session, name_mesh_and_tags, raise_on_all_ranks
 from heartpatch.geometry.model import (
-    CELL_MARKERS, MARKERS, BiVParameters, Ellipsoid, Geometry, LVParameters, check_resolution, geometry_hash,
-    mesh_size,
+    CELL_MARKERS, MARKERS, BiVParameters, Ellipsoid, Geometry, Grading, LVParameters, geometry_hash, mesh_size,
+    resolve_grading,
 )
 
 _PLANE_TOL = 1e-5  # mm: a sampled surface lies in the base plane when all its points are this close
@@ -43,6 +47,7 @@ def biv_ellipsoid(
     resolution: str = "default",
     comm: MPI.Comm = MPI.COMM_WORLD,
     cache_dir: str | Path | None | bool = None,
+    grading: Grading | Mapping | None = None,
 ) -> Geometry:
     """The idealized biventricular heart (SPEC 1), meshed with tetrahedra and tagged.
 
@@ -50,18 +55,21 @@ def biv_ellipsoid(
     ----------
     params : BiVParameters, optional
         Ellipsoid semi-axes etc. in mm (default: :class:`BiVParameters`).
-    resolution : {"coarse", "default", "fine"}
-        Mesh size as a fraction of the LV wall (:data:`MESH_SIZE_FACTOR`).
+    resolution : {"coarse", "default", "fine", "graded"}
+        Mesh size as a fraction of the LV wall (:data:`MESH_SIZE_FACTOR`), or ``"graded"``: fine over the
+        infarct and patch, coarser elsewhere (``grading``).
     comm : MPI communicator
         The mesh is generated on rank 0 and distributed over ``comm``.
     cache_dir : path, optional
         Root of the mesh cache (default ``$HEARTPATCH_CACHE/meshes`` or ``~/.cache/heartpatch/meshes``);
         ``False`` disables caching.
+    grading : Grading or mapping, optional
+        The sizes and the refined region of a ``"graded"`` mesh (:class:`~heartpatch.geometry.model.Grading`;
+        its defaults: 2 mm over the default infarct border zone and patch, the default size elsewhere).
     """
     params = params if params is not None else BiVParameters()
     params.validate()
-    check_resolution(resolution)
-    return _generated_geometry(params, resolution, comm, cache_dir)
+    return _generated_geometry(params, resolution, comm, cache_dir, grading)
 
 
 def lv_ellipsoid(
@@ -69,25 +77,28 @@ def lv_ellipsoid(
     resolution: str = "default",
     comm: MPI.Comm = MPI.COMM_WORLD,
     cache_dir: str | Path | None | bool = None,
+    grading: Grading | Mapping | None = None,
 ) -> Geometry:
     """A truncated ellipsoidal LV (tags LV_ENDO, EPI, BASE); see :func:`biv_ellipsoid` for the arguments."""
     params = params if params is not None else LVParameters()
     params.validate()
-    check_resolution(resolution)
-    return _generated_geometry(params, resolution, comm, cache_dir)
+    return _generated_geometry(params, resolution, comm, cache_dir, grading)
 
 
-def _generated_geometry(params, resolution: str, comm: MPI.Comm, cache_dir) -> Geometry:
+def _generated_geometry(params, resolution: str, comm: MPI.Comm, cache_dir, grading=None) -> Geometry:
     """Read the mesh from the cache, or generate it and store it there atomically."""
-    key = geometry_hash(params.kind, params, resolution)
-    return cache.cached_geometry(key, comm, cache_dir, lambda: _mesh_with_gmsh(params, resolution, comm, key))
+    grading = resolve_grading(params, resolution, grading)
+    key = geometry_hash(params.kind, params, resolution, grading)
+    return cache.cached_geometry(
+        key, comm, cache_dir, lambda: _mesh_with_gmsh(params, resolution, comm, key, grading)
+    )
 
 
-def _mesh_with_gmsh(params, resolution: str, comm: MPI.Comm, key: str) -> Geometry:
+def _mesh_with_gmsh(params, resolution: str, comm: MPI.Comm, key: str, grading: Grading | None = None) -> Geometry:
     """Build and mesh the model on rank 0, distribute it, and wrap it as a Geometry."""
     import gmsh
 
-    h = mesh_size(params, resolution)
+    h = mesh_size(params, resolution) if grading is None else grading.remote_size
     build = {"biv": _build_biv, "lv": _build_lv}[params.kind]
     session = gmsh_session(f"heartpatch-{params.kind}") if comm.rank == 0 else contextlib.nullcontext()
     with session:
@@ -95,7 +106,10 @@ def _mesh_with_gmsh(params, resolution: str, comm: MPI.Comm, key: str) -> Geomet
         if comm.rank == 0:
             try:
                 build(params)
-                _generate(h)
+                if grading is None:
+                    _generate(h)
+                else:
+                    _generate_graded(grading)
             except HeartpatchError as exc:
                 error = (type(exc).__name__, str(exc))
             except Exception as exc:  # gmsh raises plain Exceptions
@@ -106,6 +120,8 @@ def _mesh_with_gmsh(params, resolution: str, comm: MPI.Comm, key: str) -> Geomet
     name_mesh_and_tags(mesh, facet_tags, cell_tags)
     markers = {n: v for n, v in MARKERS.items() if n in data.physical_groups}
     parameters = params.to_dict() | {"resolution": resolution, "mesh_size": h}
+    if grading is not None:
+        parameters["grading"] = grading.to_dict()
     landmarks = biv_landmarks(params) if params.kind == "biv" else lv_landmarks(params)
     return Geometry(mesh, facet_tags, cell_tags, markers, params.kind, parameters, key, landmarks)
 
@@ -242,6 +258,44 @@ def _generate(h: float) -> None:
         "Mesh.MeshSizeExtendFromBoundary": 1,
         "Mesh.Algorithm": 6,  # Frontal-Delaunay surfaces
         "Mesh.Algorithm3D": 1,  # Delaunay volumes
+        "Mesh.ElementOrder": 1,
+        "Mesh.Optimize": 1,
+        "Mesh.OptimizeNetgen": 1,
+    }.items():
+        gmsh.option.setNumber(option, value)
+    gmsh.model.mesh.generate(3)
+
+
+def _generate_graded(grading: Grading) -> None:
+    """Tetrahedralize with a background size field graded around the refinement centre.
+
+    The size is ``infarct_size`` within ``graded_radius`` of ``refine_centre`` (Euclidean distance, a MathEval
+    field), rising linearly to ``remote_size`` over ``grading_distance`` (a Threshold field of that distance)
+    and ``remote_size`` beyond. The background field alone sets the size: no extension from the boundary,
+    from points or from curvature. Otherwise the recipe of :func:`_generate`.
+    """
+    import gmsh
+
+    field = gmsh.model.mesh.field
+    distance = field.add("MathEval")
+    # gmsh's expression parser aborts the process on "x--1" or "1e-05": write (x-(c))*(x-(c)), c in fixed point
+    terms = "+".join(f"({v}-({c:.9f}))*({v}-({c:.9f}))" for v, c in zip("xyz", grading.refine_centre))
+    field.setString(distance, "F", f"Sqrt({terms})")
+    size = field.add("Threshold")
+    field.setNumber(size, "InField", distance)
+    field.setNumber(size, "SizeMin", grading.infarct_size)
+    field.setNumber(size, "SizeMax", grading.remote_size)
+    field.setNumber(size, "DistMin", grading.graded_radius)
+    field.setNumber(size, "DistMax", grading.graded_radius + grading.grading_distance)
+    field.setAsBackgroundMesh(size)
+    for option, value in {
+        "Mesh.MeshSizeMin": 0.5 * grading.infarct_size,
+        "Mesh.MeshSizeMax": grading.remote_size,
+        "Mesh.MeshSizeFromCurvature": 0,
+        "Mesh.MeshSizeFromPoints": 0,
+        "Mesh.MeshSizeExtendFromBoundary": 0,
+        "Mesh.Algorithm": 6,
+        "Mesh.Algorithm3D": 1,
         "Mesh.ElementOrder": 1,
         "Mesh.Optimize": 1,
         "Mesh.OptimizeNetgen": 1,

@@ -40,7 +40,8 @@ MARKERS: dict[str, int] = {"LV_ENDO": 1, "RV_ENDO": 2, "EPI": 3, "BASE": 4}
 CELL_MARKERS: dict[str, int] = {"MYOCARDIUM": 1}
 """Cell markers (a later stage adds PATCH = 2)."""
 
-RESOLUTIONS = ("coarse", "default", "fine")
+RESOLUTIONS = ("coarse", "default", "fine", "graded")
+"""Mesh resolutions: three uniform sizes (:data:`MESH_SIZE_FACTOR`) and ``"graded"`` (:class:`Grading`)."""
 
 MESH_SIZE_FACTOR = {"coarse": 0.85, "default": 0.46, "fine": 0.29}
 """Target tetrahedron edge length as a fraction of the geometry's length scale: the LV wall thickness at the
@@ -272,9 +273,13 @@ def check_resolution(resolution: str) -> None:
 
 
 def mesh_size(params: BiVParameters | LVParameters, resolution: str) -> float:
-    """Target tetrahedron edge length (mm): a fraction of the length scale (:data:`MESH_SIZE_FACTOR`)."""
+    """Target tetrahedron edge length (mm): a fraction of the length scale (:data:`MESH_SIZE_FACTOR`).
+
+    For ``"graded"`` it is the default remote size (that of ``"default"``); a graded mesh's own sizes are
+    those of its :class:`Grading`.
+    """
     check_resolution(resolution)
-    return MESH_SIZE_FACTOR[resolution] * params.length_scale
+    return MESH_SIZE_FACTOR["default" if resolution == "graded" else resolution] * params.length_scale
 
 
 def file_hash(path: str | Path) -> str:
@@ -282,16 +287,162 @@ def file_hash(path: str | Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
-def geometry_hash(kind: str, params: BiVParameters | LVParameters, resolution: str) -> str:
-    """sha256 of the kind, parameters, resolution, mesh size and :data:`GENERATOR_VERSION` (the cache key)."""
+def geometry_hash(
+    kind: str, params: BiVParameters | LVParameters, resolution: str, grading: Grading | Mapping | None = None
+) -> str:
+    """sha256 of the kind, parameters, resolution, mesh size and :data:`GENERATOR_VERSION` (the cache key).
+
+    A ``"graded"`` mesh also hashes every resolved grading parameter (:meth:`Grading.resolved`, defaults
+    filled in); the payload of the uniform resolutions is unchanged by the grading option.
+    """
+    grading = resolve_grading(params, resolution, grading)
     payload = {
         "kind": kind,
         "parameters": params.to_dict(),
         "resolution": resolution,
-        "mesh_size": mesh_size(params, resolution),
+        "mesh_size": mesh_size(params, resolution) if grading is None else grading.remote_size,
         "generator": GENERATOR_VERSION,
     }
+    if grading is not None:
+        payload["grading"] = grading.to_dict()
     return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Graded meshes
+# ----------------------------------------------------------------------------------------------------------
+
+DEFAULT_INFARCT_SIZE = 2.0
+"""mm: element size of a graded mesh over the infarct and patch (the paper's meshes: 1.3-1.9 mm)."""
+
+MIN_INFARCT_SIZE = 0.5
+"""mm: smallest allowed ``infarct_size`` (below it the idealized heart would need millions of cells)."""
+
+GRADED_MARGIN = 5.0
+"""mm: the fully refined ball reaches this far beyond the default border zone / surface patch radius."""
+
+GRADING_SLOPE = 0.25
+"""Default grading: the element size grows by at most this fraction of an element per element length
+(d h / d r), so the size goes from ``infarct_size`` to ``remote_size`` over (remote - infarct) / slope mm."""
+
+
+def default_graded_radius() -> float:
+    """mm: max(default infarct border_radius, default surface-patch radius) + :data:`GRADED_MARGIN`.
+
+    The defaults are read from the ``[infarct]`` and ``[patch]`` schemas (:class:`heartpatch.config.InfarctSpec`,
+    :class:`~heartpatch.config.PatchSpec`), so the default refinement covers the default border zone and patch.
+    A ball about the epicardial centre of this radius contains the transmural region under an epicardial disc
+    of geodesic radius ``r`` < radius: chords are shorter than geodesics, and the wall under the disc narrows
+    towards the endocardium (the LV endocardium has the smaller radius).
+    """
+    from heartpatch.config import InfarctSpec, PatchSpec
+
+    border = InfarctSpec.model_fields["border_radius"].default
+    patch = PatchSpec.model_fields["radius"].default
+    return float(max(border, patch) + GRADED_MARGIN)
+
+
+@dataclass(frozen=True)
+class Grading:
+    """A mesh graded around the infarct: ``"graded"`` resolution (lengths in mm; None = the default).
+
+    The target element size is ``infarct_size`` within ``graded_radius`` of ``refine_centre`` (the Euclidean
+    distance), grows linearly to ``remote_size`` over the next ``grading_distance`` and is ``remote_size``
+    beyond (a gmsh Threshold field of the distance; :func:`heartpatch.geometry.idealized.biv_ellipsoid`).
+
+    Defaults: ``infarct_size`` :data:`DEFAULT_INFARCT_SIZE`, ``remote_size`` the ``"default"`` resolution's
+    size, ``graded_radius`` :func:`default_graded_radius`, ``grading_distance`` (remote - infarct) /
+    :data:`GRADING_SLOPE`, ``refine_centre`` the geometry's default infarct centre (landmark
+    ``lv_free_wall_mid``, SPEC 4). The names are those of the ``[geometry]`` keys.
+    """
+
+    infarct_size: float | None = None
+    remote_size: float | None = None
+    graded_radius: float | None = None
+    grading_distance: float | None = None
+    refine_centre: tuple[float, float, float] | None = None
+
+    @classmethod
+    def of(cls, grading: Grading | Mapping | None) -> Grading:
+        if isinstance(grading, Grading):
+            return grading
+        grading = dict(grading or {})
+        names = [f.name for f in dataclasses.fields(cls)]
+        unknown = sorted(set(grading) - set(names))
+        if unknown:
+            raise ConfigError(f"unknown grading parameter(s) {unknown}; allowed: {', '.join(names)}")
+        return cls(**grading)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        if d["refine_centre"] is not None:
+            d["refine_centre"] = [float(c) for c in d["refine_centre"]]
+        return d
+
+    def given(self) -> bool:
+        return any(v is not None for v in dataclasses.asdict(self).values())
+
+    def resolved(self, params: BiVParameters | LVParameters) -> Grading:
+        """Every default filled in for ``params`` and checked; ConfigError names the ``geometry.*`` key."""
+        from heartpatch.geometry.idealized import biv_landmarks, lv_landmarks
+
+        def number(name: str, value) -> float:
+            try:
+                value = float(value)
+            except (TypeError, ValueError):
+                raise ConfigError(f"geometry.{name} = {value!r} must be a number (mm)") from None
+            if not (math.isfinite(value) and value > 0):
+                raise ConfigError(f"geometry.{name} = {value:g} must be a positive length (mm)")
+            return value
+
+        remote = number("remote_size", mesh_size(params, "default") if self.remote_size is None else self.remote_size)
+        fine = number("infarct_size", DEFAULT_INFARCT_SIZE if self.infarct_size is None else self.infarct_size)
+        if fine > remote:
+            raise ConfigError(
+                f"geometry.infarct_size = {fine:g} mm must not exceed geometry.remote_size = {remote:g} mm "
+                "(the mesh is refined over the infarct, coarser elsewhere)"
+            )
+        if fine < MIN_INFARCT_SIZE:
+            raise ConfigError(
+                f"geometry.infarct_size = {fine:g} mm is below {MIN_INFARCT_SIZE:g} mm (millions of cells); "
+                "the paper's meshes have 1.3-1.9 mm elements"
+            )
+        radius = number("graded_radius", default_graded_radius() if self.graded_radius is None else self.graded_radius)
+        default_distance = max((remote - fine) / GRADING_SLOPE, fine)
+        distance = number("grading_distance", default_distance if self.grading_distance is None
+                          else self.grading_distance)  # fmt: skip
+        if self.refine_centre is None:
+            marks = biv_landmarks(params) if params.kind == "biv" else lv_landmarks(params)
+            centre = tuple(float(c) for c in marks["lv_free_wall_mid"])
+        else:
+            centre = tuple(float(c) for c in self.refine_centre)
+            if len(centre) != 3 or not all(math.isfinite(c) for c in centre):
+                raise ConfigError(f"geometry.refine_centre = {list(self.refine_centre)} must be [x, y, z] (mm)")
+            epi = params.lv_epi()
+            offset = abs(float(epi.level(np.asarray(centre))[0])) * min(epi.a_x, epi.c)
+            if offset > radius:
+                raise ConfigError(
+                    f"geometry.refine_centre = {[round(c, 1) for c in centre]} mm is about {offset:.0f} mm from the "
+                    f"LV epicardium, farther than geometry.graded_radius = {radius:g} mm: the refined region would "
+                    "miss the wall; give a point on the LV free-wall epicardium (the infarct centre)"
+                )
+        return Grading(fine, remote, radius, distance, centre)
+
+
+def resolve_grading(
+    params: BiVParameters | LVParameters, resolution: str, grading: Grading | Mapping | None
+) -> Grading | None:
+    """The resolved :class:`Grading` of a ``"graded"`` mesh, None for a uniform one (which takes none)."""
+    check_resolution(resolution)
+    grading = Grading.of(grading)
+    if resolution != "graded":
+        if grading.given():
+            raise ConfigError(
+                f"the grading parameters {sorted(k for k, v in grading.to_dict().items() if v is not None)} apply "
+                f"to resolution = 'graded' only (this mesh has resolution = {resolution!r})"
+            )
+        return None
+    return grading.resolved(params)
 
 
 # ----------------------------------------------------------------------------------------------------------
