@@ -21,6 +21,7 @@ class Resolution(str, Enum):
     coarse = "coarse"
     default = "default"
     fine = "fine"
+    graded = "graded"
 
 
 def _parse_parameter_options(args: list[str]) -> dict[str, str]:
@@ -59,6 +60,11 @@ def register(app: typer.Typer) -> None:
             False, "--list-parameters", help="Show the geometry parameters (options) of --kind and exit."
         ),
         no_cache: bool = typer.Option(False, "--no-cache", help="Regenerate even if the mesh is cached."),
+        infarct_size: float = typer.Option(None, "--infarct-size", help="graded: size over the infarct (mm, 2)."),
+        remote_size: float = typer.Option(None, "--remote-size", help="graded: size elsewhere (mm, the default's)."),
+        graded_radius: float = typer.Option(None, "--graded-radius", help="graded: radius refined fully (mm, 35)."),
+        grading_distance: float = typer.Option(None, "--grading-distance", help="graded: fine to remote over (mm)."),
+        refine_centre: str = typer.Option(None, "--refine-centre", help="graded: x,y,z (mm; the infarct centre)."),
     ):
         """Build the idealized heart geometry, write it to --out and print a summary.
 
@@ -92,9 +98,19 @@ def register(app: typer.Typer) -> None:
             base = geo.LVParameters.land2015()
         params = cls.from_overrides(_parse_parameter_options(list(ctx.args)), base=base)
 
+        centre = None
+        if refine_centre is not None:
+            try:
+                centre = tuple(float(c) for c in refine_centre.split(","))
+            except ValueError:
+                centre = ()
+            if len(centre) != 3:
+                raise ConfigError(f"--refine-centre {refine_centre!r}: give x,y,z in mm, e.g. 25.7,-25.7,-48")
+        grading = geo.Grading(infarct_size, remote_size, graded_radius, grading_distance, centre)
+
         build = geo.biv_ellipsoid if kind is Kind.biv else geo.lv_ellipsoid
         with console.status(f"meshing the {kind.value} geometry ({resolution.value})"):
-            geometry = build(params, resolution.value, cache_dir=False if no_cache else None)
+            geometry = build(params, resolution.value, cache_dir=False if no_cache else None, grading=grading)
             directory = geo.write_geometry(geometry, out)
             info = geo.summary(geometry)
         # (Rendering PNG views of the regions/fibers of `geometry` into `directory` belongs here.)
@@ -119,5 +135,8 @@ def _print_summary(console, info: dict, directory: Path) -> None:
         table.add_row(f"{cavity} cavity volume (mL)", f"{volume:.1f}")
     for name, count in info["tags"].items():
         table.add_row(f"tag {name} (facets)", f"{count}")
+    for name, value in (info.get("grading") or {}).items():
+        shown = ", ".join(f"{c:.1f}" for c in value) if isinstance(value, list) else f"{value:g}"
+        table.add_row(f"grading {name} (mm)", shown)
     table.add_row("hash", info["mesh_hash"][:16])
     console.print(table)

@@ -3,7 +3,8 @@
 The package's public interface; the parts live in
 
 * :mod:`~heartpatch.geometry.model`: :class:`Geometry` (a tagged mesh), the parameter sets
-  :class:`BiVParameters` / :class:`LVParameters`, mesh sizes, :class:`Grading` (graded meshes) and content hashes, the tag conventions;
+  :class:`BiVParameters` / :class:`LVParameters`, mesh sizes, :class:`Grading` (graded meshes), content
+  hashes, the tag conventions;
 * :mod:`~heartpatch.geometry.idealized`: gmsh generation of the idealized hearts and their landmarks;
 * :mod:`~heartpatch.geometry.cache`: the mesh cache (``$HEARTPATCH_CACHE/meshes/<hash>/``, atomic writes);
 * :mod:`~heartpatch.geometry.io`: geometry directories (XDMF + JSON), user meshes, their landmarks;

@@ -266,6 +266,7 @@ def summary(geometry: Geometry) -> dict[str, Any]:
         "myocardial_volume_ml": mesh.comm.allreduce(
             float(np.abs(_local_cell_volumes(mesh)).sum()), op=MPI.SUM) * 1e-3,  # fmt: skip
         "tags": {name: geometry.facet_count(name) for name in geometry.markers},
+        "grading": (geometry.parameters or {}).get("grading"),
     }
 
 
