@@ -271,8 +271,13 @@ def _generate_graded(grading: Grading) -> None:
 
     The size is ``infarct_size`` within ``graded_radius`` of ``refine_centre`` (Euclidean distance, a MathEval
     field), rising linearly to ``remote_size`` over ``grading_distance`` (a Threshold field of that distance)
-    and ``remote_size`` beyond. The background field alone sets the size: no extension from the boundary,
-    from points or from curvature. Otherwise the recipe of :func:`_generate`.
+    and ``remote_size`` beyond. The background field sets the size of the surface mesh (no size from points or
+    from curvature); in the volume the size is the smaller of the field and the sizes extended from the surface
+    mesh. That extension (``Mesh.MeshSizeExtendFromBoundary = 1``, as for the uniform meshes) only lowers the
+    size where the surface mesh is finer than the field, in the crease where the RV epicardium meets the LV
+    near the apex: without it the slivers there bring the minimum radius ratio of the default graded BiV from
+    0.28 down to 0.13 (and 0.33 -> 0.24 for infarct_size = 3 mm), for 4-6 % fewer dofs. Otherwise the recipe of
+    :func:`_generate`.
     """
     import gmsh
 
@@ -293,7 +298,7 @@ def _generate_graded(grading: Grading) -> None:
         "Mesh.MeshSizeMax": grading.remote_size,
         "Mesh.MeshSizeFromCurvature": 0,
         "Mesh.MeshSizeFromPoints": 0,
-        "Mesh.MeshSizeExtendFromBoundary": 0,
+        "Mesh.MeshSizeExtendFromBoundary": 1,  # see above: the surface mesh bounds the volume size
         "Mesh.Algorithm": 6,
         "Mesh.Algorithm3D": 1,
         "Mesh.ElementOrder": 1,
