@@ -118,7 +118,9 @@ def test_grading_defaults():
     assert r.infarct_size == 2.0 and r.remote_size == pytest.approx(G.mesh_size(p, "default"))
     assert r.graded_radius == max(InfarctSpec().border_radius, PatchSpec(kind="surface").radius) + 5.0
     assert r.grading_distance == pytest.approx((r.remote_size - r.infarct_size) / G.model.GRADING_SLOPE)
-    assert r.refine_centre == pytest.approx(G.biv_landmarks(p)["lv_free_wall_mid"])
+    assert list(r.refine_centre) == G.biv_landmarks(p)["lv_free_wall_mid"]
+    lv = G.LVParameters(free_wall_angle_deg=10.0)
+    assert list(G.resolve_grading(lv, "graded", {}).refine_centre) == G.lv_landmarks(lv)["lv_free_wall_mid"]
 
 
 # ---------------------------------------------------------------------------------------------- validation

@@ -17,7 +17,6 @@ from __future__ import annotations
 import heartpatch  # noqa: F401  (orders MPI before petsc4py/dolfinx)
 
 import contextlib
-import math
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -29,8 +28,8 @@ from heartpatch.errors import ConfigError, HeartpatchError, MeshError
 import heartpatch.geometry.cache as cache
 from heartpatch.geometry.io import cell_partitioner, gmsh_session, name_mesh_and_tags, raise_on_all_ranks
 from heartpatch.geometry.model import (
-    CELL_MARKERS, MARKERS, BiVParameters, Ellipsoid, Geometry, Grading, LVParameters, geometry_hash, mesh_size,
-    resolve_grading,
+    CELL_MARKERS, MARKERS, BiVParameters, Ellipsoid, Geometry, Grading, LVParameters, free_wall_direction,
+    geometry_hash, mesh_size, resolve_grading,
 )
 
 _PLANE_TOL = 1e-5  # mm: a sampled surface lies in the base plane when all its points are this close
@@ -314,16 +313,10 @@ def _generate_graded(grading: Grading) -> None:
 # ----------------------------------------------------------------------------------------------------------
 
 
-def _free_wall_direction(angle_deg: float) -> np.ndarray:
-    """Unit vector in the short-axis plane, from lateral (-y) rotated by ``angle_deg`` towards anterior (+x)."""
-    a = math.radians(angle_deg)
-    return np.array([math.sin(a), -math.cos(a), 0.0])
-
-
 def _lv_axis_landmarks(endo: Ellipsoid, epi: Ellipsoid, base: float, angle_deg: float) -> dict[str, list[float]]:
     """Landmarks of an LV on the z-axis: apex, base centre, mid-height free-wall points (endo and epi)."""
     z_mid = 0.5 * (base - epi.c)
-    d = _free_wall_direction(angle_deg)
+    d = free_wall_direction(angle_deg)
     on_epi = d * epi.a_x * epi.section_scale(z_mid) + [0.0, 0.0, z_mid]
     on_endo = d * endo.a_x * endo.section_scale(z_mid) + [0.0, 0.0, z_mid]
     return {

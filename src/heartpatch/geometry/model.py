@@ -384,7 +384,6 @@ class Grading:
 
     def resolved(self, params: BiVParameters | LVParameters) -> Grading:
         """Every default filled in for ``params`` and checked; ConfigError names the ``geometry.*`` key."""
-        from heartpatch.geometry.idealized import biv_landmarks, lv_landmarks
 
         def number(name: str, value) -> float:
             try:
@@ -412,8 +411,7 @@ class Grading:
         distance = number("grading_distance", default_distance if self.grading_distance is None
                           else self.grading_distance)  # fmt: skip
         if self.refine_centre is None:
-            marks = biv_landmarks(params) if params.kind == "biv" else lv_landmarks(params)
-            centre = tuple(float(c) for c in marks["lv_free_wall_mid"])
+            centre = tuple(float(c) for c in lv_free_wall_mid(params))
         else:
             centre = tuple(float(c) for c in self.refine_centre)
             if len(centre) != 3 or not all(math.isfinite(c) for c in centre):
@@ -427,6 +425,20 @@ class Grading:
                     "miss the wall; give a point on the LV free-wall epicardium (the infarct centre)"
                 )
         return Grading(fine, remote, radius, distance, centre)
+
+
+def free_wall_direction(angle_deg: float) -> np.ndarray:
+    """Unit vector in the short-axis plane, from lateral (-y) rotated by ``angle_deg`` towards anterior (+x)."""
+    a = math.radians(angle_deg)
+    return np.array([math.sin(a), -math.cos(a), 0.0])
+
+
+def lv_free_wall_mid(params: BiVParameters | LVParameters) -> np.ndarray:
+    """The landmark ``lv_free_wall_mid`` (the default infarct centre, SPEC 4): the LV epicardium at mid height
+    (half-way from the base to the epicardial apex) in the free-wall direction."""
+    epi = params.lv_epi()
+    z_mid = 0.5 * (params.base - epi.c)
+    return free_wall_direction(params.free_wall_angle_deg) * epi.a_x * epi.section_scale(z_mid) + [0.0, 0.0, z_mid]
 
 
 def resolve_grading(
