@@ -64,7 +64,7 @@ def build_geometry(cfg: GeometryConfig, comm=MPI.COMM_WORLD, cache_dir=None):
     )
     params = cls(**cfg.parameters)
     builder = biv_ellipsoid if cfg.kind == "biv" else lv_ellipsoid
-    return builder(params, resolution=cfg.resolution, comm=comm, cache_dir=cache_dir)
+    return builder(params, resolution=cfg.resolution, comm=comm, cache_dir=cache_dir, grading=cfg.grading_options())
 
 
 def fiber_angles(cfg: FiberConfig) -> FiberAngles:
