@@ -78,8 +78,10 @@ def measure(resolution: str, grading: dict | None) -> dict:
             "volume_error_vs_lens": T.patch_volume(patched) / lens - 1.0,
             "valid": G.check_tetrahedra(b.points, b.cells).valid,
         },
-        "thinned": {"valid": G.check_tetrahedra(bt.points, bt.cells).valid,
-                    "quality_min": G.check_tetrahedra(bt.points, bt.cells).quality_min},  # fmt: skip
+        "thinned": {
+            "valid": G.check_tetrahedra(bt.points, bt.cells).valid,
+            "quality_min": G.check_tetrahedra(bt.points, bt.cells).quality_min,
+        },
     }
 
 

@@ -48,8 +48,11 @@ def worker(args) -> None:
         import heartpatch.mechanics as mechanics
 
         mechanics.DEFAULT_JIT_OPTIONS = mechanics.FAST_JIT_OPTIONS
-    overrides = {"geometry.resolution": args.resolution, "numerics.degree": args.degree,
-                 "numerics.acceleration": args.acceleration}  # fmt: skip
+    overrides = {
+        "geometry.resolution": args.resolution,
+        "numerics.degree": args.degree,
+        "numerics.acceleration": args.acceleration,
+    }
     if args.quadrature_degree:
         overrides["numerics.quadrature_degree"] = args.quadrature_degree
     cfg = with_overrides(load_case(default_calibration_dir() / "healthy.toml"), overrides, "benchmark")
@@ -58,8 +61,14 @@ def worker(args) -> None:
     t_build = time.perf_counter() - t0
     circ = build_circulation(cfg)
     h = cfg.heartbeat
-    hb = CoupledHeartbeat(heart.mechanics, heart.solver, heart.alpha, build_activation(cfg, circ.params), circ,
-                          TimeStepping(h.dt_active, h.dt_passive, h.dt_min))  # fmt: skip
+    hb = CoupledHeartbeat(
+        heart.mechanics,
+        heart.solver,
+        heart.alpha,
+        build_activation(cfg, circ.params),
+        circ,
+        TimeStepping(h.dt_active, h.dt_passive, h.dt_min),
+    )
     if args.predictor:
         hb.predictor = args.predictor
     heart.solver.options.blr_tolerance = args.blr
@@ -171,9 +180,12 @@ def paths_table(runs: list[dict], title: str) -> list[str]:
             f"{m['LV']['sv_ml']:.4f} | {m['LV']['ef']:.5f} | {m['LV']['p_peak_mmhg']:.3f} | {m['RV']['sv_ml']:.4f} | "
             f"{_metric_diff(ref, m):.1e} |"
         )
-    lines.append("\nCounts and seconds are totals over the prefit and all cycles run; 'Newton its/step' is per solve. "
-                 "Paths run " + ("concurrently (the same machine load)" if runs[0].get("concurrent") else
-                                 "one after the other") + "; seconds are noisy on the shared machine, counts are not.")
+    lines.append(
+        "\nCounts and seconds are totals over the prefit and all cycles run; 'Newton its/step' is per solve. "
+        "Paths run "
+        + ("concurrently (the same machine load)" if runs[0].get("concurrent") else "one after the other")
+        + "; seconds are noisy on the shared machine, counts are not."
+    )
     return lines
 
 
@@ -256,14 +268,27 @@ def main() -> None:
     ap.add_argument("--jit", default="default", choices=["default", "fast"], help="worker: JIT flags of R and K")
     ap.add_argument("--blr", type=float, default=0.0, help="worker: MUMPS BLR dropping tolerance (0: exact LU)")
     ap.add_argument("--quadrature-degree", type=int, default=0, help="worker: numerics.quadrature_degree (0: default)")
-    ap.add_argument("--paths", help=f"compare these solver paths (comma-separated, of {sorted(PATHS)}) on one heart "
-                    "(the first rank count of --ranks) and write heartbeat_paths.{json,md}")  # fmt: skip
-    ap.add_argument("--add-path", action="append", default=[], metavar="KEY:PATH=JSON",
-                    help="add a worker's JSON as path PATH to the heartbeat_paths table KEY (e.g. coarse-P2-1rank)")
+    ap.add_argument(
+        "--paths",
+        help=f"compare these solver paths (comma-separated, of {sorted(PATHS)}) on one heart "
+        "(the first rank count of --ranks) and write heartbeat_paths.{json,md}",
+    )
+    ap.add_argument(
+        "--add-path",
+        action="append",
+        default=[],
+        metavar="KEY:PATH=JSON",
+        help="add a worker's JSON as path PATH to the heartbeat_paths table KEY (e.g. coarse-P2-1rank)",
+    )
     ap.add_argument("--note", action="append", default=[], metavar="KEY=TEXT", help="a remark under table KEY")
     ap.add_argument("--concurrent", action="store_true", help="with --paths: run the paths at the same time")
-    ap.add_argument("--include", action="append", default=[], metavar="JSON",
-                    help="a worker's JSON measured earlier (with 'method': a periodicity run), listed with these runs")
+    ap.add_argument(
+        "--include",
+        action="append",
+        default=[],
+        metavar="JSON",
+        help="a worker's JSON measured earlier (with 'method': a periodicity run), listed with these runs",
+    )
     args = ap.parse_args()
     if args.worker:
         return worker(args)
@@ -277,8 +302,9 @@ def main() -> None:
         for spec in args.add_path:
             key, rest = spec.split(":", 1)
             name, f = rest.split("=", 1)
-            added.setdefault(key, []).append({**json.loads(Path(f).read_text()), "path": name, "separate": True,
-                                              "commit": _common.commit()})  # fmt: skip
+            added.setdefault(key, []).append(
+                {**json.loads(Path(f).read_text()), "path": name, "separate": True, "commit": _common.commit()}
+            )
         return write_paths({}, added, dict(n.split("=", 1) for n in args.note))
     ranks = [int(r) for r in args.ranks.split(",")]
     earlier = [json.loads(Path(f).read_text()) for f in args.include]
@@ -293,16 +319,29 @@ def main() -> None:
             for i, (label, flags) in enumerate(PERIODICITY_RUNS):
                 if label in {r["method"] for r in periodicity}:
                     continue  # included from an earlier run
-                extra = ["--resolution", "coarse", "--degree", "2", "--max-cycles", str(args.periodicity_cycles), *flags]
+                extra = [
+                    "--resolution",
+                    "coarse",
+                    "--degree",
+                    "2",
+                    "--max-cycles",
+                    str(args.periodicity_cycles),
+                    *flags,
+                ]
                 r = _common.run_worker(__file__, 1, extra, Path(tmp) / f"per{i}.json")
                 periodicity.append({**r, "method": label})
     speed.sort(key=lambda r: r["ranks"])
     order = [label for label, _ in PERIODICITY_RUNS]
     periodicity.sort(key=lambda r: order.index(r["method"]) if r["method"] in order else len(order))
     data = {"benchmark": "coupled heartbeat", "machine": _common.machine(), "speed": speed, "periodicity": periodicity}
-    lines = [f"# Coupled heartbeat benchmark\n\nmachine: {data['machine']}\n",
-             "runs (commit, date): " + "; ".join(f"{r.get('ranks')} rank(s) {r.get('commit', '?')} {r.get('date', '?')}"
-                                                 for r in speed + periodicity) + "\n"]  # fmt: skip
+    lines = [
+        f"# Coupled heartbeat benchmark\n\nmachine: {data['machine']}\n",
+        "runs (commit, date): "
+        + "; ".join(
+            f"{r.get('ranks')} rank(s) {r.get('commit', '?')} {r.get('date', '?')}" for r in speed + periodicity
+        )
+        + "\n",
+    ]
     if speed:
         ref = speed[0]["metrics_last_cycle"]["LV"]
         lines += [
@@ -323,8 +362,10 @@ def main() -> None:
                 f"{r['t_jacobian_seconds']:.1f} | {r['t_factor_solve_seconds']:.1f} | {m['sv_ml']:.3f} | {m['ef']:.4f} | "
                 f"{m['p_peak_mmhg']:.2f} | {abs(m['sv_ml'] - ref['sv_ml']) / ref['sv_ml']:.1e} |"
             )
-        lines.append("\nNewton iterations and tangent refreshes are totals over all cycles run; residual/Jacobian/"
-                     "factor+solve seconds too (prefit included).")
+        lines.append(
+            "\nNewton iterations and tangent refreshes are totals over all cycles run; residual/Jacobian/"
+            "factor+solve seconds too (prefit included)."
+        )
     if periodicity:
         lines += [
             "\n## Cycles to periodicity (calibrated coarse BiV, P2, tol 1e-3)\n",
@@ -335,8 +376,10 @@ def main() -> None:
             errs = ", ".join(f"{e:.1e}" for e in r["periodicity_errors"])
             secs = sum(r["seconds_per_cycle"]) / len(r["seconds_per_cycle"])
             sv = r["metrics_last_cycle"]["LV"]["sv_ml"]
-            lines.append(f"| {r['method']} | {r['cycles']} | {r['periodic']} | {errs} | {r['prefit_seconds']:.1f} | "
-                         f"{secs:.1f} | {sv:.3f} |")
+            lines.append(
+                f"| {r['method']} | {r['cycles']} | {r['periodic']} | {errs} | {r['prefit_seconds']:.1f} | "
+                f"{secs:.1f} | {sv:.3f} |"
+            )
     _common.write("heartbeat", data, "\n".join(lines) + "\n")
 
 

@@ -73,7 +73,16 @@ def main() -> None:
     runs = []
     with tempfile.TemporaryDirectory() as tmp:
         for n in (int(r) for r in args.ranks.split(",")):
-            extra = ["--resolution", args.resolution, "--steps", str(args.steps), "--lv", str(args.lv), "--rv", str(args.rv)]
+            extra = [
+                "--resolution",
+                args.resolution,
+                "--steps",
+                str(args.steps),
+                "--lv",
+                str(args.lv),
+                "--rv",
+                str(args.rv),
+            ]
             runs.append(_common.run_worker(__file__, n, extra, Path(tmp) / f"r{n}.json"))
     ref = runs[0]["final_volume_mL"]
     for r in runs:

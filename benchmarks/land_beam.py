@@ -35,18 +35,23 @@ KAPPA_STUDY = "mixed P2-P1, kappa study (one mesh)"
 
 def studies(quick: bool) -> dict[str, list[dict]]:
     """The runs of each study, as keyword arguments of :func:`solve_land_beam`."""
-    ladder = (lambda full, short: short if quick else full)
+    ladder = lambda full, short: short if quick else full
     return {
         "mixed P2-P1, incompressible": [
-            dict(n=n, degree=2, formulation="mixed") for n in ladder((1, 2, 3, 4, 5, 6), (1, 2))],
+            dict(n=n, degree=2, formulation="mixed") for n in ladder((1, 2, 3, 4, 5, 6), (1, 2))
+        ],
         KAPPA_STUDY: [
-            dict(n=ladder(3, 1), degree=2, formulation="mixed", kappa=k) for k in (1e2, 1e3, 1e4, 1e5, math.inf)],
+            dict(n=ladder(3, 1), degree=2, formulation="mixed", kappa=k) for k in (1e2, 1e3, 1e4, 1e5, math.inf)
+        ],
         "displacement P1, kappa=1e4": [
-            dict(n=n, degree=1, formulation="displacement", kappa=1e4) for n in ladder((1, 2, 4, 8), (1, 2))],
+            dict(n=n, degree=1, formulation="displacement", kappa=1e4) for n in ladder((1, 2, 4, 8), (1, 2))
+        ],
         "displacement P2, kappa=1e3": [
-            dict(n=n, degree=2, formulation="displacement", kappa=1e3) for n in ladder((1, 2, 3), (1,))],
+            dict(n=n, degree=2, formulation="displacement", kappa=1e3) for n in ladder((1, 2, 3), (1,))
+        ],
         "displacement P2, kappa=1e4": [
-            dict(n=n, degree=2, formulation="displacement", kappa=1e4) for n in ladder((1, 2, 3, 4), (1,))],
+            dict(n=n, degree=2, formulation="displacement", kappa=1e4) for n in ladder((1, 2, 3, 4), (1,))
+        ],
     }
 
 
@@ -80,23 +85,34 @@ def to_markdown(records: list[dict], extrapolated: dict | None) -> str:
         "",
     ]
     if extrapolated:
-        lines += [f"Richardson extrapolation of the mixed P2-P1 sequence: **{extrapolated['tip_z']:.4f} mm** "
-                  f"(observed order {extrapolated['order']:.2f} in h).", ""]
+        lines += [
+            f"Richardson extrapolation of the mixed P2-P1 sequence: **{extrapolated['tip_z']:.4f} mm** "
+            f"(observed order {extrapolated['order']:.2f} in h).",
+            "",
+        ]
     for study in dict.fromkeys(r["study"] for r in records):
-        lines += [f"## {study}", "",
-                  "| n | degree | kappa [kPa] | dofs | tip z [mm] | vs 4.17 | Newton its | increments | time [s] |",
-                  "|---|---|---|---|---|---|---|---|---|"]
+        lines += [
+            f"## {study}",
+            "",
+            "| n | degree | kappa [kPa] | dofs | tip z [mm] | vs 4.17 | Newton its | increments | time [s] |",
+            "|---|---|---|---|---|---|---|---|---|",
+        ]
         for r in (r for r in records if r["study"] == study):
             kappa = "inf" if math.isinf(r["kappa"]) else f"{r['kappa']:.0e}"
             lines.append(
                 f"| {r['n']} | P{r['degree']} | {kappa} | {r['num_dofs']} | {r['tip_z']:.4f} | "
                 f"{100 * (r['tip_z'] - LAND_2015_TIP_Z) / LAND_2015_TIP_Z:+.2f} % | {r['newton_iterations']} | "
-                f"{r['load_steps']} | {r['wall_time']:.1f} |")
+                f"{r['load_steps']} | {r['wall_time']:.1f} |"
+            )
         if study == KAPPA_STUDY:
             rows = [r for r in records if r["study"] == study]
             exact = next(r["tip_z"] for r in rows if math.isinf(r["kappa"]))
-            lines.append("\nChange against the incompressible solution on the same mesh: " + ", ".join(
-                f"kappa = {r['kappa']:.0e}: {r['tip_z'] - exact:+.2e} mm" for r in rows if math.isfinite(r["kappa"])))
+            lines.append(
+                "\nChange against the incompressible solution on the same mesh: "
+                + ", ".join(
+                    f"kappa = {r['kappa']:.0e}: {r['tip_z'] - exact:+.2e} mm" for r in rows if math.isfinite(r["kappa"])
+                )
+            )
         lines.append("")
     lines += [
         "Reading: the Taylor-Hood sequence converges monotonically from below to the published value; its",
@@ -125,7 +141,8 @@ def main() -> None:
                 records.append({"study": study, **dataclasses.asdict(result), "deflection": result.deflection})
                 progress.console.print(
                     f"{study:32s} n={result.n:<2d} P{result.degree} dofs={result.num_dofs:<6d} "
-                    f"tip z = {result.tip_z:.4f} mm  ({result.newton_iterations} Newton its, {result.wall_time:.1f} s)")
+                    f"tip z = {result.tip_z:.4f} mm  ({result.newton_iterations} Newton its, {result.wall_time:.1f} s)"
+                )
                 progress.advance(task)
 
     mixed = [r for r in records if r["study"] == "mixed P2-P1, incompressible"]

@@ -47,15 +47,26 @@ def summarise(out: Path) -> dict:
         rd = variant_run(out, name)
         if rd.has_metrics():
             m = rd.read_metrics()
-            row.update(cycles=m.get("cycles"), periodicity_error=(m.get("periodicity_errors") or [None])[-1],
-                       dofs=m.get("dofs"), lv_sv_ml=m["metrics"]["LV"]["sv_ml"],
-                       seconds_per_cycle=m.get("seconds_per_cycle"))  # fmt: skip
+            row.update(
+                cycles=m.get("cycles"),
+                periodicity_error=(m.get("periodicity_errors") or [None])[-1],
+                dofs=m.get("dofs"),
+                lv_sv_ml=m["metrics"]["LV"]["sv_ml"],
+                seconds_per_cycle=m.get("seconds_per_cycle"),
+            )
         rec = record["variants"].get(name, {})
         row.update({k: rec[k] for k in ("metrics", "fr", "uncertainty") if k in rec})
         rows[name] = row
-    return {"study": run["study"], "preset": run["preset"], "jobs": run["jobs"], "wall_seconds": run["wall_seconds"],
-            "uncertainty": record["uncertainty"], "variants": rows, "findings": record["findings"],
-            "findings_paper": record["findings_paper"]}  # fmt: skip
+    return {
+        "study": run["study"],
+        "preset": run["preset"],
+        "jobs": run["jobs"],
+        "wall_seconds": run["wall_seconds"],
+        "uncertainty": record["uncertainty"],
+        "variants": rows,
+        "findings": record["findings"],
+        "findings_paper": record["findings_paper"],
+    }
 
 
 def _pm(x: dict | None, digits: int) -> str:
@@ -70,16 +81,34 @@ def main() -> None:
     ap.add_argument("--preset", default="quick", help="a preset of the paper study, or 'default' for none")
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--out", type=Path, help="results directory (default: a fresh temporary one)")
-    ap.add_argument("--earlier-invocation-seconds", type=float, action="append", default=[], metavar="S",
-                    help="wall time of an earlier invocation of the same study, whose finished variants were reused")
-    ap.add_argument("--remark", action="append", default=[],
-                    help="a line on the conditions of the run (e.g. other work on the machine), kept with the figures")
+    ap.add_argument(
+        "--earlier-invocation-seconds",
+        type=float,
+        action="append",
+        default=[],
+        metavar="S",
+        help="wall time of an earlier invocation of the same study, whose finished variants were reused",
+    )
+    ap.add_argument(
+        "--remark",
+        action="append",
+        default=[],
+        help="a line on the conditions of the run (e.g. other work on the machine), kept with the figures",
+    )
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         out = args.out or Path(tmp) / "study"
         if read_run_json(out) is None:
-            cmd = [str(Path(sys.executable).with_name("heartpatch")), "study", "paper", "--jobs", str(args.jobs),
-                   "--out", str(out), "--no-report"]  # fmt: skip
+            cmd = [
+                str(Path(sys.executable).with_name("heartpatch")),
+                "study",
+                "paper",
+                "--jobs",
+                str(args.jobs),
+                "--out",
+                str(out),
+                "--no-report",
+            ]
             if args.preset != "default":
                 cmd += ["--preset", args.preset]
             t0 = time.perf_counter()
@@ -109,9 +138,20 @@ def main() -> None:
     for name, r in data["variants"].items():
         err = r.get("periodicity_error")
         lv, fr = r.get("metrics", {}).get("LV", {}), r.get("fr", {})
-        cells = [name, r["state"], f"{r['seconds']:.0f}", str(r.get("cycles", "")), "" if err is None else f"{err:.1e}",
-                 _pm(lv.get("edv_ml"), 2), _pm(lv.get("sv_ml"), 2), _pm(lv.get("ef"), 4), _pm(lv.get("sw_j"), 4),
-                 _pm(lv.get("p_peak_mmhg"), 1), _pm(fr.get("sv_ml"), 3), _pm(fr.get("sw_j"), 3)]
+        cells = [
+            name,
+            r["state"],
+            f"{r['seconds']:.0f}",
+            str(r.get("cycles", "")),
+            "" if err is None else f"{err:.1e}",
+            _pm(lv.get("edv_ml"), 2),
+            _pm(lv.get("sv_ml"), 2),
+            _pm(lv.get("ef"), 4),
+            _pm(lv.get("sw_j"), 4),
+            _pm(lv.get("p_peak_mmhg"), 1),
+            _pm(fr.get("sv_ml"), 3),
+            _pm(fr.get("sw_j"), 3),
+        ]
         lines.append("| " + " | ".join(cells) + " |")
     lines += ["", "| finding | verdict | rests on | paper's table |", "|---|---|---|---|"]
     for i, f in enumerate(data["findings"]):

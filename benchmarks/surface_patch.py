@@ -59,16 +59,23 @@ def measure(args) -> dict:
             heart = build_heart(case, active=False)
             v0 = heart.mechanics.cavity_volumes()
             res = inflate(heart.mechanics, heart.solver, pressures, steps=args.steps)
-            rows.append({
-                "heart": label, "variant": variant, "fiber_transfer": path,
-                "reference": None if patch is None else REFERENCE[variant],
-                "stiffness": case.patch.stiffness if case.patch is not None else None,
-                "V0_mL": {c: v / 1e3 for c, v in v0.items()},
-                "V_ED_mL": {c: res.volume[c][-1] / 1e3 for c in res.volume},
-                "seconds": time.perf_counter() - t0,
-            })  # fmt: skip
-            print(f"{label:22s} {path or '-':10s} LV {rows[-1]['V_ED_mL']['LV']:9.4f}  RV {rows[-1]['V_ED_mL']['RV']:9.4f}"
-                  f"  ({rows[-1]['seconds']:.0f} s)", flush=True)  # fmt: skip
+            rows.append(
+                {
+                    "heart": label,
+                    "variant": variant,
+                    "fiber_transfer": path,
+                    "reference": None if patch is None else REFERENCE[variant],
+                    "stiffness": case.patch.stiffness if case.patch is not None else None,
+                    "V0_mL": {c: v / 1e3 for c, v in v0.items()},
+                    "V_ED_mL": {c: res.volume[c][-1] / 1e3 for c in res.volume},
+                    "seconds": time.perf_counter() - t0,
+                }
+            )
+            print(
+                f"{label:22s} {path or '-':10s} LV {rows[-1]['V_ED_mL']['LV']:9.4f}  RV {rows[-1]['V_ED_mL']['RV']:9.4f}"
+                f"  ({rows[-1]['seconds']:.0f} s)",
+                flush=True,
+            )
     return {"resolution": args.resolution, "lv_mmHg": args.lv, "rv_mmHg": args.rv, "steps": args.steps, "rows": rows}
 
 
@@ -93,8 +100,10 @@ def markdown(data: dict) -> str:
         else:
             base = ref[r["reference"]]["V_ED_mL"]
             d = tuple(f"{v[c] - base[c]:+.4f}" for c in ("LV", "RV"))
-        out.append(f"| {r['heart']} | {r['fiber_transfer'] or '(reference)'} | {v0['LV']:.4f} | {v0['RV']:.4f} | "
-                   f"{v['LV']:.4f} | {v['RV']:.4f} | {d[0]} | {d[1]} |")  # fmt: skip
+        out.append(
+            f"| {r['heart']} | {r['fiber_transfer'] or '(reference)'} | {v0['LV']:.4f} | {v0['RV']:.4f} | "
+            f"{v['LV']:.4f} | {v['RV']:.4f} | {d[0]} | {d[1]} |"
+        )
     out.append("")
     return "\n".join(out)
 
@@ -105,14 +114,22 @@ def main() -> None:
     ap.add_argument("--lv", type=float, default=12.0, help="LV end-diastolic pressure, mmHg")
     ap.add_argument("--rv", type=float, default=5.0, help="RV end-diastolic pressure, mmHg")
     ap.add_argument("--steps", type=int, default=4)
-    ap.add_argument("--hearts", nargs="*", default=None,
-                    help="only these hearts (labels without the bracket: fibrotic, surface, 'stiff layer', ...)")
+    ap.add_argument(
+        "--hearts",
+        nargs="*",
+        default=None,
+        help="only these hearts (labels without the bracket: fibrotic, surface, 'stiff layer', ...)",
+    )
     ap.add_argument("--name", default=None, help="results file stem (default surface_patch[_<resolution>])")
     args = ap.parse_args()
     t0 = time.perf_counter()
     data = measure(args)
-    data.update(wall_seconds_total=time.perf_counter() - t0, commit=_common.commit(), machine=_common.machine(),
-                date=time.strftime("%Y-%m-%d %H:%M:%S"))  # fmt: skip
+    data.update(
+        wall_seconds_total=time.perf_counter() - t0,
+        commit=_common.commit(),
+        machine=_common.machine(),
+        date=time.strftime("%Y-%m-%d %H:%M:%S"),
+    )
     name = args.name or ("surface_patch" if args.resolution == "coarse" else f"surface_patch_{args.resolution}")
     _common.write(name, data, markdown(data))
 

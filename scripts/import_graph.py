@@ -22,22 +22,43 @@ ROOT = Path(__file__).resolve().parents[1] / "src" / "heartpatch"
 #: layer of each top-level module or package of heartpatch, from the bottom (0) to the top
 LAYERS: dict[str, int] = {
     # 0: vocabulary: errors, units and the TOML schemas of every section
-    "errors": 0, "units": 0, "config": 0,
+    "errors": 0,
+    "units": 0,
+    "config": 0,
     # 1: array-level mesh tools, files, and the models that need no mesh
-    "meshkit": 1, "fields": 1, "output": 1, "checkpoint": 1,
-    "activation": 1, "circulation": 1, "constitutive": 1, "metrics": 1, "surrogate": 1,
+    "meshkit": 1,
+    "fields": 1,
+    "output": 1,
+    "checkpoint": 1,
+    "activation": 1,
+    "circulation": 1,
+    "constitutive": 1,
+    "metrics": 1,
+    "surrogate": 1,
     # 2: the mesh, and the run directory's file contract
-    "geometry": 2, "rundir": 2,
+    "geometry": 2,
+    "rundir": 2,
     # 3: fields on the mesh and the finite-element problem
-    "microstructure": 3, "tissue": 3, "mechanics": 3, "solver": 3,
+    "microstructure": 3,
+    "tissue": 3,
+    "mechanics": 3,
+    "solver": 3,
     # 4: the assembled heart and what drives it
-    "heart": 4, "inflation": 4, "heartbeat": 4,
+    "heart": 4,
+    "inflation": 4,
+    "heartbeat": 4,
     # 5: checking and running a case
-    "validation": 5, "run": 5, "render": 5, "verification": 5,
+    "validation": 5,
+    "run": 5,
+    "render": 5,
+    "verification": 5,
     # 6: workflows on many runs
-    "calibration": 6, "study": 6, "report": 6,
+    "calibration": 6,
+    "study": 6,
+    "report": 6,
     # 7: the command line
-    "commands": 7, "cli": 7,
+    "commands": 7,
+    "cli": 7,
 }
 
 

@@ -95,8 +95,9 @@ def test_passive_fit_recovers_known_multipliers():
     targets = PassiveTargets.from_samples(p_lv, V["LV"], ed, "inflation with known multipliers")
 
     start = CaseConfig.model_validate(COARSE_P1)  # Table 2: k_LV = 1, R = 28.9, k_e = 1
-    fitter = build_heart(start, geometry=heart.geometry, microstructure=heart.microstructure, active=False,
-                         klotz_multipliers=True)
+    fitter = build_heart(
+        start, geometry=heart.geometry, microstructure=heart.microstructure, active=False, klotz_multipliers=True
+    )
     fit = fit_passive(fitter, targets, PassiveFitOptions(xtol=1e-4))
     got = fit.parameters.material_overrides()
     for k, v in known.items():
@@ -118,8 +119,9 @@ def test_calibrate_passive_cli_fits_klotz_and_the_snippet_reproduces_it(tmp_path
     case = tmp_path / "case.toml"
     case.write_text('[geometry]\nresolution = "coarse"\n[numerics]\ndegree = 1\n')
     out = tmp_path / "passive"
-    r = CliRunner().invoke(app, ["calibrate", "passive", str(case), "--lv-edv", "190", "--lv-edp", "11",
-                                 "--out", str(out)])  # fmt: skip
+    r = CliRunner().invoke(
+        app, ["calibrate", "passive", str(case), "--lv-edv", "190", "--lv-edp", "11", "--out", str(out)]
+    )
     assert r.exit_code == 0, r.output
     rec = json.loads((out / "passive.json").read_text())
     assert rec["converged"]
@@ -258,13 +260,14 @@ def test_negative_activation_is_clamped_and_the_mismatch_recorded(tmp_path):
 def test_calibrate_activation_cli_with_a_data_file(tmp_path):
     """The data-file path: a CSV in s, mmHg, mL; bad files are refused with the columns named."""
     case = tmp_path / "case.toml"
-    case.write_text('[geometry]\nresolution = "coarse"\n[numerics]\ndegree = 1\n'
-                    '[material]\nlinear_scale = 0.914\nrv_scale = 26.3\nexponential_scale = 1.5\n')  # fmt: skip
+    case.write_text(
+        '[geometry]\nresolution = "coarse"\n[numerics]\ndegree = 1\n'
+        "[material]\nlinear_scale = 0.914\nrv_scale = 26.3\nexponential_scale = 1.5\n"
+    )
     data = tmp_path / "targets.csv"
     # a slow isovolumic contraction from a diastolic state of this heart (~178 mL at 6 mmHg, ~150 mL at 3 mmHg)
     t = np.linspace(0.0, 0.1, 6)
-    rows = ["t_s,p_LV_mmHg,V_LV_mL,p_RV_mmHg,V_RV_mL"] + [
-        f"{ti},{6 + 200 * ti},178,{3 + 50 * ti},150" for ti in t]
+    rows = ["t_s,p_LV_mmHg,V_LV_mL,p_RV_mmHg,V_RV_mL"] + [f"{ti},{6 + 200 * ti},178,{3 + 50 * ti},150" for ti in t]
     data.write_text("\n".join(rows) + "\n")
     out = tmp_path / "act"
     r = CliRunner().invoke(app, ["calibrate", "activation", str(case), "--targets", str(data), "--out", str(out)])
@@ -372,8 +375,7 @@ def test_physiology_check_flags_a_beat_out_of_range():
     weak["RV"].update(sv_ml=30.0, ef=0.18)
     check = physiology_check(traces, weak)
     assert not check["all_within"]
-    assert check["within"]["LV"] == {"p_peak_mmhg": True, "edp_mmhg": True, "edv_ml": True, "sv_ml": False,
-                                     "ef": False}  # fmt: skip
+    assert check["within"]["LV"] == {"p_peak_mmhg": True, "edp_mmhg": True, "edv_ml": True, "sv_ml": False, "ef": False}
     high = dict(traces, p_LV=np.full(2, 20.0 * MMHG_TO_KPA))
     check = physiology_check(high, metrics)
     assert check["values"]["LV"]["edp_mmhg"] == pytest.approx(20.0, rel=1e-12)

@@ -62,9 +62,15 @@ def test_default_parameters_follow_spec():
 
 @pytest.mark.parametrize(
     "override, field",
-    [({"R_ar_sys": -1.0}, "R_ar_sys"), ({"t_es": 1.2}, "t_es"), ({"t_es": 0.9}, "t_es"), ({"E_v_max_l": 1e-6}, "E_v_max_l"),
-     ({"R_valve_max": 1e-7}, "R_valve_max"), ({"L_ven_sys": -1.0}, "L_ven_sys")],
-)  # fmt: skip
+    [
+        ({"R_ar_sys": -1.0}, "R_ar_sys"),
+        ({"t_es": 1.2}, "t_es"),
+        ({"t_es": 0.9}, "t_es"),
+        ({"E_v_max_l": 1e-6}, "E_v_max_l"),
+        ({"R_valve_max": 1e-7}, "R_valve_max"),
+        ({"L_ven_sys": -1.0}, "L_ven_sys"),
+    ],
+)
 def test_parameter_validation_names_the_field(override, field):
     with pytest.raises(ConfigError, match=field):
         SysPulParameters.from_dict(override)
@@ -137,8 +143,12 @@ def test_valve_flows_forward_when_open_negligible_when_closed(periodic_run):
     res, P = periodic_run, periodic_run.model.params
     sl = res.cycle_slice(-1)
     p, q = res.pressures(), res.flows()
-    valves = {"q_mv": ("p_at_l", "p_v_l"), "q_av": ("p_v_l", "p_ar_sys"),
-              "q_tv": ("p_at_r", "p_v_r"), "q_pv": ("p_v_r", "p_ar_pul")}  # fmt: skip
+    valves = {
+        "q_mv": ("p_at_l", "p_v_l"),
+        "q_av": ("p_v_l", "p_ar_sys"),
+        "q_tv": ("p_at_r", "p_v_r"),
+        "q_pv": ("p_v_r", "p_ar_pul"),
+    }
     open_ = {}
     for name, (up, down) in valves.items():
         dp, flow = p[up][sl] - p[down][sl], q[name][sl]
@@ -209,8 +219,10 @@ def test_physiological_values_at_periodic_state(periodic_run):
     lv, rv = m["LV"], m["RV"]
     print(f"\n0D heart, periodic after {periodic_run.n_cycles} cycles:")
     for side, v in m.items():
-        print(f"  {side}: EDV {v.edv_ml:.1f} mL, ESV {v.esv_ml:.1f} mL, SV {v.sv_ml:.1f} mL, EF {v.ef:.3f}, "
-              f"SW {v.sw_j:.3f} J, peak {v.p_peak_mmhg:.1f} mmHg")  # fmt: skip
+        print(
+            f"  {side}: EDV {v.edv_ml:.1f} mL, ESV {v.esv_ml:.1f} mL, SV {v.sv_ml:.1f} mL, EF {v.ef:.3f}, "
+            f"SW {v.sw_j:.3f} J, peak {v.p_peak_mmhg:.1f} mmHg"
+        )
     assert 80 < lv.p_peak_mmhg < 180
     assert 15 < rv.p_peak_mmhg < 60
     assert 30 < lv.sv_ml < 150 and 30 < rv.sv_ml < 150
@@ -248,8 +260,10 @@ def _check_jacobian_fd(model, x_np1, x_n, t_n, dt, theta, p_v, rel_h=1e-6):
     for j in range(N_STATE):
         e = np.zeros(N_STATE)
         e[j] = h[j]
-        J_fd[:, j] = (model.residual(x_np1 + e, x_n, t_n, dt, theta, p_v=p_v)
-                      - model.residual(x_np1 - e, x_n, t_n, dt, theta, p_v=p_v)) / (2 * h[j])  # fmt: skip
+        J_fd[:, j] = (
+            model.residual(x_np1 + e, x_n, t_n, dt, theta, p_v=p_v)
+            - model.residual(x_np1 - e, x_n, t_n, dt, theta, p_v=p_v)
+        ) / (2 * h[j])
     terms = model.m * (np.abs(x_np1) + np.abs(x_n)) / dt + np.abs(J) @ np.abs(x_np1)
     noise = 1e-14 * terms[:, None] / h[None, :]
     bad = np.abs(J - J_fd) > 1e-6 * np.abs(J) + noise
@@ -275,8 +289,10 @@ def test_jacobian_matches_finite_differences(mode, kind):
             for j in range(2):
                 e = np.zeros(2)
                 e[j] = 1e-6
-                B_fd[:, j] = (model.residual(x_np1, x_n, t_n, dt, theta, p_v=p_v + e)
-                              - model.residual(x_np1, x_n, t_n, dt, theta, p_v=p_v - e)) / 2e-6  # fmt: skip
+                B_fd[:, j] = (
+                    model.residual(x_np1, x_n, t_n, dt, theta, p_v=p_v + e)
+                    - model.residual(x_np1, x_n, t_n, dt, theta, p_v=p_v - e)
+                ) / 2e-6
             np.testing.assert_allclose(B, B_fd, rtol=1e-6, atol=1e-6 * np.abs(B).max())
 
 
@@ -299,9 +315,10 @@ def test_jacobian_in_smooth_valve_transition():
 
 @pytest.mark.parametrize("kind", ["diode", "smooth"])
 @pytest.mark.parametrize(
-    "t_cycle, h", [(0.1, 1e-2), (0.24, 0.1), (0.4, 1e-2), (0.6, 0.1)],
+    "t_cycle, h",
+    [(0.1, 1e-2), (0.24, 0.1), (0.4, 1e-2), (0.6, 0.1)],
     ids=["filling", "isovolumic-contraction", "ejection", "isovolumic-relaxation"],
-)  # fmt: skip
+)
 def test_coupled_dV_dp_matches_finite_differences(short_run, kind, t_cycle, h):
     model = SysPulModel(valve=ValveLaw(kind), ventricles="coupled")
     dt = 2e-3
@@ -360,8 +377,9 @@ def test_cli_circulation(tmp_path):
     from heartpatch.cli import app
 
     out = tmp_path / "circ"
-    result = CliRunner().invoke(app, ["circulation", "--cycles", "2", "--dt", "5e-3", "--valve", "smooth",
-                                      "--out", str(out)])  # fmt: skip
+    result = CliRunner().invoke(
+        app, ["circulation", "--cycles", "2", "--dt", "5e-3", "--valve", "smooth", "--out", str(out)]
+    )
     assert result.exit_code == 0, result.output
     assert "EDV" in result.output and "stroke work" in result.output
     doc = json.loads((out / "metrics.json").read_text())

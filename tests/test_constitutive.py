@@ -83,14 +83,19 @@ def np_paper(F, frame, p: cm.Nordsletten2021):
     C = F.T @ F
     J = np.linalg.det(F)
     Ci = np.linalg.inv(C)
-    I = {k: np.tensordot(C, sym_outer(a, b)) for k, (a, b) in
-         {"ff": (f, f), "ss": (s, s), "nn": (n, n), "fs": (f, s), "fn": (f, n), "sn": (s, n)}.items()}
+    I = {
+        k: np.tensordot(C, sym_outer(a, b))
+        for k, (a, b) in {"ff": (f, f), "ss": (s, s), "nn": (n, n), "fs": (f, s), "fn": (f, n), "sn": (s, n)}.items()
+    }
     W1 = np.exp(p.b1 * (np.trace(C) - 3))
     W2 = np.exp(p.b2 * (I["fs"] ** 2 + I["fn"] ** 2 + I["sn"] ** 2))
-    S_v = (p.b_ff * (W1 * I["ff"] - 1) * np.outer(f, f) + p.b_ss * (W1 * I["ss"] - 1) * np.outer(s, s)
-           + p.b_nn * (W1 * I["nn"] - 1) * np.outer(n, n)
-           + W2 * (p.b_fs * I["fs"] * sym_outer(f, s) + p.b_fn * I["fn"] * sym_outer(f, n)
-                   + p.b_sn * I["sn"] * sym_outer(s, n)))
+    S_v = (
+        p.b_ff * (W1 * I["ff"] - 1) * np.outer(f, f)
+        + p.b_ss * (W1 * I["ss"] - 1) * np.outer(s, s)
+        + p.b_nn * (W1 * I["nn"] - 1) * np.outer(n, n)
+        + W2
+        * (p.b_fs * I["fs"] * sym_outer(f, s) + p.b_fn * I["fn"] * sym_outer(f, n) + p.b_sn * I["sn"] * sym_outer(s, n))
+    )
     S_e = p.a * J ** (-2 / 3) * (I3 - np.trace(C) / 3 * Ci)
     S_p = Ci * (p.K1 * (J - 1) * J + p.K2 * np.log(J))
     return S_v, S_e, S_p
@@ -112,11 +117,16 @@ def np_guccione(F, frame, p: cm.Guccione):
     f, s, n = frame
     E = 0.5 * (F.T @ F - I3)
     Eab = lambda a, b: a @ E @ b  # noqa: E731
-    Q = (p.b_f * Eab(f, f) ** 2 + p.b_t * (Eab(s, s) ** 2 + Eab(n, n) ** 2 + 2 * Eab(s, n) ** 2)
-         + p.b_fs * (2 * Eab(f, s) ** 2 + 2 * Eab(f, n) ** 2))
-    dQ = (2 * p.b_f * Eab(f, f) * np.outer(f, f)
-          + p.b_t * (2 * Eab(s, s) * np.outer(s, s) + 2 * Eab(n, n) * np.outer(n, n) + 4 * Eab(s, n) * sym_outer(s, n))
-          + p.b_fs * (4 * Eab(f, s) * sym_outer(f, s) + 4 * Eab(f, n) * sym_outer(f, n)))
+    Q = (
+        p.b_f * Eab(f, f) ** 2
+        + p.b_t * (Eab(s, s) ** 2 + Eab(n, n) ** 2 + 2 * Eab(s, n) ** 2)
+        + p.b_fs * (2 * Eab(f, s) ** 2 + 2 * Eab(f, n) ** 2)
+    )
+    dQ = (
+        2 * p.b_f * Eab(f, f) * np.outer(f, f)
+        + p.b_t * (2 * Eab(s, s) * np.outer(s, s) + 2 * Eab(n, n) * np.outer(n, n) + 4 * Eab(s, n) * sym_outer(s, n))
+        + p.b_fs * (4 * Eab(f, s) * sym_outer(f, s) + 4 * Eab(f, n) * sym_outer(f, n))
+    )
     return 0.5 * p.C * np.exp(Q) * dQ + np_volumetric(F, p.kappa)
 
 
@@ -236,9 +246,14 @@ def test_stiffening_in_fibre_direction(point_laws):
 def test_scaled_linear_doubles_S_v_and_S_e(cell):
     scaled = PAPER.scaled(linear=2.0, exponential=1.0)
     ev = {
-        (law_name, part): PointStress(cell, lambda F, f, s, n, law=law, part=part: {
-            "S_v": law.S_v(F, f, s, n), "S_e": law.S_e(F), "S_p": law.S_p(F)}[part])
-        for law_name, law in (("base", PAPER), ("scaled", scaled)) for part in ("S_v", "S_e", "S_p")
+        (law_name, part): PointStress(
+            cell,
+            lambda F, f, s, n, law=law, part=part: {"S_v": law.S_v(F, f, s, n), "S_e": law.S_e(F), "S_p": law.S_p(F)}[
+                part
+            ],
+        )
+        for law_name, law in (("base", PAPER), ("scaled", scaled))
+        for part in ("S_v", "S_e", "S_p")
     }
     F, frame = random_F(), random_frame()
     for part, factor in (("S_v", 2.0), ("S_e", 2.0), ("S_p", 1.0)):
@@ -251,8 +266,11 @@ def test_scaled_exponential_multiplies_b1_b2(cell):
     scaled = PAPER.scaled(linear=1.5, exponential=1.3)
     ev = PointStress(cell, lambda F, f, s, n: scaled.S(F, f, s, n))
     reference = dataclasses.replace(
-        PAPER, b1=1.3 * 4.61, b2=1.3 * 0.533, **{k: 1.5 * getattr(PAPER, k) for k in
-                                                 ("b_ff", "b_ss", "b_nn", "b_fs", "b_fn", "b_sn", "a")})
+        PAPER,
+        b1=1.3 * 4.61,
+        b2=1.3 * 0.533,
+        **{k: 1.5 * getattr(PAPER, k) for k in ("b_ff", "b_ss", "b_nn", "b_fs", "b_fn", "b_sn", "a")},
+    )
     F, frame = random_F(), random_frame()
     np.testing.assert_allclose(ev(F, frame), sum(np_paper(F, frame, reference)), rtol=1e-10)
 
@@ -347,8 +365,9 @@ def fe_setup():
     activation.interpolate(lambda X: 0.3 + 0.7 * X[1])
     # a non-trivial displacement: fibres shortened to lambda_f ~ 0.7 at x = 1, plus random noise
     u = dolfinx.fem.Function(V)
-    u.interpolate(lambda X: np.vstack([
-        -0.15 * X[0] ** 2 + 0.05 * X[1], 0.08 * X[0] * X[2], 0.1 * X[2] ** 2 - 0.05 * X[1]]))
+    u.interpolate(
+        lambda X: np.vstack([-0.15 * X[0] ** 2 + 0.05 * X[1], 0.08 * X[0] * X[2], 0.1 * X[2] ** 2 - 0.05 * X[1]])
+    )
     u.x.array[:] += 0.02 * RNG.uniform(-1, 1, u.x.array.size)
     du = dolfinx.fem.Function(V)
     du.x.array[:] = RNG.uniform(-1, 1, du.x.array.size)
@@ -360,10 +379,12 @@ def _tangent_laws(s):
     return {
         "paper+active": cm.Myocardium(
             PAPER.scaled(linear=s["stiffness"], exponential=dolfinx.fem.Constant(s["mesh"], 1.1)),
-            cm.LengthDependentActiveStress(alpha)),
+            cm.LengthDependentActiveStress(alpha),
+        ),
         "guccione": cm.Guccione(C=2.0 * s["stiffness"], kappa=100.0),
-        "holzapfel_ogden+tension": cm.Myocardium(cm.HolzapfelOgden(a=0.059 * s["stiffness"], kappa=100.0),
-                                                 cm.ConstantActiveTension(5.0 * s["activation"])),
+        "holzapfel_ogden+tension": cm.Myocardium(
+            cm.HolzapfelOgden(a=0.059 * s["stiffness"], kappa=100.0), cm.ConstantActiveTension(5.0 * s["activation"])
+        ),
         "neo_hookean": cm.NeoHookean(mu=s["stiffness"], kappa=50.0),
     }
 

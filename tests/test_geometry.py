@@ -319,8 +319,12 @@ def test_write_read_roundtrip(biv, tmp_path):
     assert meta["markers"] == geo.MARKERS and meta["mesh_hash"] == biv.mesh_hash
     back = geo.read_geometry(directory)
     assert (back.kind, back.markers, back.parameters, back.mesh_hash, back.landmarks) == (
-        biv.kind, biv.markers, biv.parameters, biv.mesh_hash, biv.landmarks,
-    )  # fmt: skip
+        biv.kind,
+        biv.markers,
+        biv.parameters,
+        biv.mesh_hash,
+        biv.landmarks,
+    )
     for name in geo.MARKERS:
         assert back.facet_count(name) == biv.facet_count(name)
         assert area(global_triangles(back, name)) == pytest.approx(area(global_triangles(biv, name)), rel=1e-12)
@@ -437,8 +441,19 @@ def test_mesh_command_writes_and_summarizes(tmp_path):
     from heartpatch.cli import app
 
     out = tmp_path / "lv"
-    args = ["mesh", "--out", str(out), "--kind", "lv", "--resolution", "coarse", "--r-short-endo", "20",
-            "--r-long-endo=80", "--no-cache"]  # fmt: skip
+    args = [
+        "mesh",
+        "--out",
+        str(out),
+        "--kind",
+        "lv",
+        "--resolution",
+        "coarse",
+        "--r-short-endo",
+        "20",
+        "--r-long-endo=80",
+        "--no-cache",
+    ]
     result = CliRunner().invoke(app, args)
     assert result.exit_code == 0, result.output
     meta = json.loads((out / "geometry.json").read_text())
@@ -472,8 +487,13 @@ def test_parallel_biv_has_the_same_global_mesh(biv):
     if not mpiexec.exists():
         pytest.skip("mpiexec not available")
     env = dict(os.environ, OMP_NUM_THREADS="1")
-    run = subprocess.run([str(mpiexec), "-n", "2", sys.executable, "-c", MPI_SCRIPT],
-                         capture_output=True, text=True, timeout=240, env=env)  # fmt: skip
+    run = subprocess.run(
+        [str(mpiexec), "-n", "2", sys.executable, "-c", MPI_SCRIPT],
+        capture_output=True,
+        text=True,
+        timeout=240,
+        env=env,
+    )
     assert run.returncode == 0, run.stderr
     line = next(ln for ln in run.stdout.splitlines() if ln.startswith("RESULT"))
     counts = {n: biv.facet_count(n) for n in biv.markers}

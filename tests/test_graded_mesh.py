@@ -100,8 +100,13 @@ def test_cache_key_includes_every_grading_parameter(graded):
     p = G.BiVParameters()
     base = G.geometry_hash("biv", p, "graded", CHEAP)
     assert graded.mesh_hash == base
-    changes = {"infarct_size": 5.0, "remote_size": 11.0, "graded_radius": 30.0, "grading_distance": 10.0,
-               "refine_centre": (25.0, -26.0, -47.0)}  # fmt: skip
+    changes = {
+        "infarct_size": 5.0,
+        "remote_size": 11.0,
+        "graded_radius": 30.0,
+        "grading_distance": 10.0,
+        "refine_centre": (25.0, -26.0, -47.0),
+    }
     assert set(changes) == {f for f in G.Grading.__dataclass_fields__}
     keys = {name: G.geometry_hash("biv", p, "graded", CHEAP | {name: v}) for name, v in changes.items()}
     assert len(set(keys.values()) | {base}) == len(changes) + 1
@@ -233,8 +238,10 @@ def test_mesh_and_show_commands_on_a_graded_heart(tmp_path):
     assert isinstance(bad.exception, ConfigError) and "resolution = 'graded'" in str(bad.exception)
 
     case = tmp_path / "case.toml"
-    case.write_text('[geometry]\nresolution = "graded"\ninfarct_size = 4.0\nremote_size = 12.0\n[infarct]\n'
-                    '[patch]\nkind = "surface"\n')  # fmt: skip
+    case.write_text(
+        '[geometry]\nresolution = "graded"\ninfarct_size = 4.0\nremote_size = 12.0\n[infarct]\n'
+        '[patch]\nkind = "surface"\n'
+    )
     result = CliRunner().invoke(app, ["show", str(case), "--out", str(tmp_path / "show")])
     assert result.exception is None or isinstance(result.exception, SystemExit), result.output
     for name in ("regions.png", "patch.png", "fibers.png", "tissue.vtu"):

@@ -29,7 +29,9 @@ def make_heartbeat(case=CASE, dynamics=None, cache=None):
     circ = build_circulation(cfg)
     act = build_activation(cfg, circ.params)
     h = cfg.heartbeat
-    hb = CoupledHeartbeat(heart.mechanics, heart.solver, heart.alpha, act, circ, TimeStepping(h.dt_active, h.dt_passive, h.dt_min))
+    hb = CoupledHeartbeat(
+        heart.mechanics, heart.solver, heart.alpha, act, circ, TimeStepping(h.dt_active, h.dt_passive, h.dt_min)
+    )
     return heart, hb
 
 
@@ -260,8 +262,11 @@ def test_quadratic_predictor_and_accelerated_solver_reach_the_same_states(tmp_pa
     The hearts are built one after the other from the mesh cache, so their dof orderings may differ: the
     displacements are compared as sorted values, with the volumes, pressures and the 0D state."""
     runs = {}
-    for name, acceleration, predictor in (("old", "none", "linear"), ("quadratic", "none", "quadratic"),
-                                          ("new", "anderson", "quadratic")):  # fmt: skip
+    for name, acceleration, predictor in (
+        ("old", "none", "linear"),
+        ("quadratic", "none", "quadratic"),
+        ("new", "anderson", "quadratic"),
+    ):
         heart, hb = make_heartbeat(cache=tmp_path)
         heart.solver.options.acceleration = acceleration
         hb.predictor = predictor

@@ -75,7 +75,9 @@ def test_volume_derivative_is_pressure_load(geometry):
     """dV/du = -G: the follower pressure does the work p dV (the pressure is the multiplier of the volume)."""
     mech = CardiacMechanics(geometry, neo_hookean, degree=2)
     # a smooth, non-trivial displacement that vanishes on the base z = 0
-    mech.u.interpolate(lambda x: np.vstack([0.02 * x[2] * np.sin(x[1] / 7), 0.03 * x[2] * np.cos(x[0] / 5), 0.01 * x[2] * x[0] / 10]))
+    mech.u.interpolate(
+        lambda x: np.vstack([0.02 * x[2] * np.sin(x[1] / 7), 0.03 * x[2] * np.cos(x[0] / 5), 0.01 * x[2] * x[0] / 10])
+    )
     du = fem.Function(mech.V)
     # radial bulging, zero on the base: changes the cavity volume at first order
     du.interpolate(lambda x: -0.01 * x[2] * np.vstack([x[0], x[1], 0.3 * x[0] * np.cos(x[1] / 4)]))
@@ -99,7 +101,9 @@ def test_tangent_with_follower_pressure_matches_finite_differences(geometry):
     """K du equals the central difference of the residual, pressure term included."""
     mech = CardiacMechanics(geometry, neo_hookean, degree=1)
     mech.set_pressures({"LV": 2.0})
-    mech.u.interpolate(lambda x: np.vstack([0.03 * x[2] * np.sin(x[1] / 6), 0.02 * x[2], 0.01 * x[2] * np.cos(x[0] / 8)]))
+    mech.u.interpolate(
+        lambda x: np.vstack([0.03 * x[2] * np.sin(x[1] / 6), 0.02 * x[2], 0.01 * x[2] * np.cos(x[0] / 8)])
+    )
     du = fem.Function(mech.V)
     du.interpolate(lambda x: np.vstack([0.01 * x[2] * np.cos(x[1] / 5), -0.01 * x[2], 0.02 * x[2] * np.sin(x[0] / 3)]))
     A = fem_petsc.assemble_matrix(mech.K)

@@ -207,8 +207,13 @@ def test_cycle_metrics_of_two_cycles_give_their_change():
     def cycle(edv):
         V, p = _rectangle_ccw(50 * ML_TO_MM3, edv * ML_TO_MM3, 8 * MMHG_TO_KPA, 110 * MMHG_TO_KPA)
         dV = np.gradient(V)
-        tr = {"t": np.linspace(0, 1, V.size), "p_LV": p, "V_LV": V, "q_mv": np.maximum(dV, 0) * 1e3,
-              "q_av": np.maximum(-dV, 0) * 1e3}
+        tr = {
+            "t": np.linspace(0, 1, V.size),
+            "p_LV": p,
+            "V_LV": V,
+            "q_mv": np.maximum(dV, 0) * 1e3,
+            "q_av": np.maximum(-dV, 0) * 1e3,
+        }
         tr.update(p_RV=tr["p_LV"] * 0.3, V_RV=tr["V_LV"], q_tv=tr["q_mv"], q_pv=tr["q_av"])
         return cycle_metrics(tr, slice(None))
 

@@ -130,10 +130,14 @@ def edges(ms: mic.Microstructure) -> np.ndarray:
 def lv_surfaces(g: geo.Geometry) -> dict[str, tuple[float, float, float]]:
     p = g.parameters
     if g.kind == "biv":
-        return {"LV_ENDO": (p["lv_endo_r_short"],) * 2 + (p["lv_endo_r_long"],),
-                "EPI": (p["lv_epi_r_short"],) * 2 + (p["lv_epi_r_long"],)}  # fmt: skip
-    return {"LV_ENDO": (p["r_short_endo"],) * 2 + (p["r_long_endo"],),
-            "EPI": (p["r_short_epi"],) * 2 + (p["r_long_epi"],)}  # fmt: skip
+        return {
+            "LV_ENDO": (p["lv_endo_r_short"],) * 2 + (p["lv_endo_r_long"],),
+            "EPI": (p["lv_epi_r_short"],) * 2 + (p["lv_epi_r_long"],),
+        }
+    return {
+        "LV_ENDO": (p["r_short_endo"],) * 2 + (p["r_long_endo"],),
+        "EPI": (p["r_short_epi"],) * 2 + (p["r_long_epi"],),
+    }
 
 
 def lv_free_wall_helix(g: geo.Geometry, ms: mic.Microstructure, name: str) -> np.ndarray:
@@ -490,9 +494,15 @@ def global_quantities(ms: mic.Microstructure) -> list:
     dx = ufl.dx(domain=ms.mesh, metadata={"quadrature_degree": 2})
     ez, ex = ufl.as_vector([0.0, 0.0, 1.0]), ufl.as_vector([1.0, 0.0, 0.0])
     return [
-        ufl.dot(ms.e_f, ez) * dx, ufl.dot(ms.e_f, ez) ** 2 * dx, ufl.dot(ms.e_s, ex) * dx,
-        ufl.dot(ms.e_c, ex) ** 2 * dx, ms.alpha * dx, ms.transmural * dx, ms.apex_base * dx, ms.ventricle * dx,
-    ]  # fmt: skip
+        ufl.dot(ms.e_f, ez) * dx,
+        ufl.dot(ms.e_f, ez) ** 2 * dx,
+        ufl.dot(ms.e_s, ex) * dx,
+        ufl.dot(ms.e_c, ex) ** 2 * dx,
+        ms.alpha * dx,
+        ms.transmural * dx,
+        ms.apex_base * dx,
+        ms.ventricle * dx,
+    ]
 
 
 def integrals(ms: mic.Microstructure) -> np.ndarray:
@@ -509,8 +519,11 @@ def test_two_ranks_give_the_same_fields(biv, ms_biv, cache_root, tmp_path):
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(Path(__file__).parent))
     run = subprocess.run(
         [str(mpiexec), "-n", "2", sys.executable, "-c", MPI_SCRIPT, str(cache_root), str(serial_file), str(out_file)],
-        capture_output=True, text=True, timeout=300, env=env,
-    )  # fmt: skip
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=env,
+    )
     assert run.returncode == 0, run.stderr
     result = json.loads(next(ln for ln in run.stdout.splitlines() if ln.startswith("RESULT"))[7:])
     assert result["owned"]  # the mesh really was distributed

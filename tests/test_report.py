@@ -59,10 +59,18 @@ def synthetic_values(study) -> dict[str, dict[str, float]]:
             sv, edv = sv_f[t.morphology] + 10.0 * t.activation * FIBER_GAIN[t.fibers] * s, edv_f[t.morphology]
         else:
             drop = 1.5 if t.morphology == "acute" else -1.0
-            sv, edv = sv_f[t.morphology] - drop + t.activation * (1.0 if t.stiffness == 1.0 else 0.9), \
-                edv_f[t.morphology] - 3.0  # fmt: skip
-        out[name] = {"sv_ml": sv, "sw_j": 0.0125 * sv, "ef": sv / edv, "p_peak_mmhg": 1.8 * sv, "edv_ml": edv,
-                     "esv_ml": edv - sv}  # fmt: skip
+            sv, edv = (
+                sv_f[t.morphology] - drop + t.activation * (1.0 if t.stiffness == 1.0 else 0.9),
+                edv_f[t.morphology] - 3.0,
+            )
+        out[name] = {
+            "sv_ml": sv,
+            "sw_j": 0.0125 * sv,
+            "ef": sv / edv,
+            "p_peak_mmhg": 1.8 * sv,
+            "edv_ml": edv,
+            "esv_ml": edv - sv,
+        }
     return out
 
 
@@ -102,7 +110,9 @@ def test_each_finding_can_fail(paper, key):
     assert findings[key].holds is False, findings[key].detail
     assert findings[key].verdict == "does not hold"
     # the other findings are untouched by this one wrong number
-    assert all(f.holds for k, f in findings.items() if k != key), {k: f.detail for k, f in findings.items() if not f.holds}
+    assert all(f.holds for k, f in findings.items() if k != key), {
+        k: f.detail for k, f in findings.items() if not f.holds
+    }
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -110,10 +120,16 @@ def test_each_finding_can_fail(paper, key):
 # ----------------------------------------------------------------------------------------------------------
 U_SMALL = {"sv_ml": 0.002, "sw_j": 0.0125 * 0.002, "edv_ml": 0.002, "esv_ml": 0.002, "ef": 1e-5, "p_peak_mmhg": 0.004}
 """Uncertainties below every difference of the synthetic heart and of its breakers."""
-BROKEN = {"fibrotic_pumps_less": "thinned_fibrotic", "monotone_in_activation": "active_30",
-          "fiber_order": "longitudinal", "alignment_benefit_grows": "aligned_80",
-          "softer_helps_stiffer_hurts": "stiffer", "transmural_beats_surface": "soft_surface",
-          "surface_restricts_filling": "thin_soft_surface", "surface_better_thinned": "active_thin_surface"}
+BROKEN = {
+    "fibrotic_pumps_less": "thinned_fibrotic",
+    "monotone_in_activation": "active_30",
+    "fiber_order": "longitudinal",
+    "alignment_benefit_grows": "aligned_80",
+    "softer_helps_stiffer_hurts": "stiffer",
+    "transmural_beats_surface": "soft_surface",
+    "surface_restricts_filling": "thin_soft_surface",
+    "surface_better_thinned": "active_thin_surface",
+}
 """The variant whose one wrong number each breaker sets."""
 
 
@@ -187,8 +203,15 @@ def test_findings_without_their_variants_are_not_checked(paper):
     values = {n: m for n, m in synthetic_values(paper).items() if n in ("healthy", "fibrotic", "basic")}
     findings = {f.key: f for f in check_findings(paper, values)}
     assert findings["fibrotic_pumps_less"].holds is True
-    for key in ("monotone_in_activation", "fiber_order", "alignment_benefit_grows", "transmural_beats_surface",
-                "surface_restricts_filling", "surface_better_thinned", "softer_helps_stiffer_hurts"):
+    for key in (
+        "monotone_in_activation",
+        "fiber_order",
+        "alignment_benefit_grows",
+        "transmural_beats_surface",
+        "surface_restricts_filling",
+        "surface_better_thinned",
+        "softer_helps_stiffer_hurts",
+    ):
         assert findings[key].holds is None and findings[key].verdict == "not checked"
 
 
@@ -241,8 +264,13 @@ extends = "fibrotic"
 infarct.kappa = 5.0
 """
 
-LV = {"healthy": (180.0, 120.0, 110.0), "fibrotic": (185.0, 133.0, 100.0), "basic": (184.0, 131.0, 101.0),
-      "active_50": (183.0, 126.0, 104.0), "surface": (181.0, 131.0, 98.0)}  # fmt: skip
+LV = {
+    "healthy": (180.0, 120.0, 110.0),
+    "fibrotic": (185.0, 133.0, 100.0),
+    "basic": (184.0, 131.0, 101.0),
+    "active_50": (183.0, 126.0, 104.0),
+    "surface": (181.0, 131.0, 98.0),
+}
 """Synthetic (EDV mL, ESV mL, peak mmHg) of the LV."""
 SURFACE_PREVIOUS = (181.3, 131.1, 98.5)
 """The loop of the cycles before the last of 'surface': its uncertainties are 0.3, 0.1, 0.2 mL, 0.5 mmHg."""
@@ -263,8 +291,13 @@ def _cycles(loops, n=200):
         V, p = _loop(edv, esv, peak, n)
         sl = slice(0 if k == 0 else 1, None)  # a cycle's first sample ends the one before
         rate = 0.5 * (edv - esv) * np.sin(th) * ML_TO_MM3  # -dV/dtheta
-        for key, x in (("t", k + th / (2.0 * np.pi)), ("p_LV", p * MMHG_TO_KPA), ("V_LV", V * ML_TO_MM3),
-                       ("q_mv", np.maximum(-rate, 0.0)), ("q_av", np.maximum(rate, 0.0))):
+        for key, x in (
+            ("t", k + th / (2.0 * np.pi)),
+            ("p_LV", p * MMHG_TO_KPA),
+            ("V_LV", V * ML_TO_MM3),
+            ("q_mv", np.maximum(-rate, 0.0)),
+            ("q_av", np.maximum(rate, 0.0)),
+        ):
             parts[key].append(x[sl])
     tr = {k: np.concatenate(v) for k, v in parts.items()}
     tr.update(p_RV=0.3 * tr["p_LV"], V_RV=0.8 * tr["V_LV"], q_tv=tr["q_mv"], q_pv=tr["q_av"])
@@ -288,22 +321,34 @@ def _write_variant(out, v, lv, uncertainty="stored", previous=None, cycles=3):
     rd = variant_run(out, v.name)
     rd.create()
     lvm = _lv_metrics(*lv)
-    rvm = {**{k: 0.8 * lvm[k] for k in ("edv_ml", "esv_ml", "sv_ml")}, "ef": lvm["ef"], "sw_j": 0.24 * lvm["sw_j"],
-           "p_peak_mmhg": 0.3 * lvm["p_peak_mmhg"]}  # the RV of the traces: 0.8 V_LV, 0.3 p_LV
+    rvm = {
+        **{k: 0.8 * lvm[k] for k in ("edv_ml", "esv_ml", "sv_ml")},
+        "ef": lvm["ef"],
+        "sw_j": 0.24 * lvm["sw_j"],
+        "p_peak_mmhg": 0.3 * lvm["p_peak_mmhg"],
+    }  # the RV of the traces: 0.8 V_LV, 0.3 p_LV
     n = 200
     tr = _cycles([previous or lv] * (cycles - 1) + [lv], n)
-    summary = {"name": v.name, "metrics": {"LV": lvm, "RV": rvm}, "cycles": cycles,
-               "periodicity_errors": [0.1, 0.01, 5e-4][-cycles:], "periodic": True,
-               "seconds_per_cycle": [10.0, 9.0, 9.5][-cycles:], "steps_last_cycle": n - 1, "dofs": 2007,
-               "provenance": {"heartpatch_version": "0.1.0", "mesh_hash": "abc123", "mpi_size": 1}}  # fmt: skip
+    summary = {
+        "name": v.name,
+        "metrics": {"LV": lvm, "RV": rvm},
+        "cycles": cycles,
+        "periodicity_errors": [0.1, 0.01, 5e-4][-cycles:],
+        "periodic": True,
+        "seconds_per_cycle": [10.0, 9.0, 9.5][-cycles:],
+        "steps_last_cycle": n - 1,
+        "dofs": 2007,
+        "provenance": {"heartpatch_version": "0.1.0", "mesh_hash": "abc123", "mpi_size": 1},
+    }
     if uncertainty != "traces":
         u = U_STORED if uncertainty == "stored" else uncertainty
         summary["uncertainty"] = {"method": "test", "LV": dict(u), "RV": {k: 0.5 * x for k, x in u.items()}}
     rd.write_metrics(summary)
     rd.write_traces(tr)  # the run directory holds traces in solver units
     _write_snapshot(rd.snapshot(2, 0.2), v.traits.patch is not None)
-    (rd.path / RECORD).write_text(json.dumps({"name": v.name, "hash": v.hash, "case_hash": v.case_hash,
-                                        "wall_seconds": 42.0}))  # fmt: skip
+    (rd.path / RECORD).write_text(
+        json.dumps({"name": v.name, "hash": v.hash, "case_hash": v.case_hash, "wall_seconds": 42.0})
+    )
     return lvm
 
 
@@ -326,23 +371,31 @@ def results_dir(tmp_path):
     write_study_json(study, out)
     # 'surface' is a result of an older version: no stored uncertainty, the previous cycle in traces.csv
     lv = {n: _write_variant(out, study.variants[n], LV[n]) for n in LV if n != "surface"}
-    lv["surface"] = _write_variant(out, study.variants["surface"], LV["surface"], "traces",
-                                   previous=SURFACE_PREVIOUS)  # fmt: skip
+    lv["surface"] = _write_variant(out, study.variants["surface"], LV["surface"], "traces", previous=SURFACE_PREVIOUS)
     # a failed variant and a half-written one (no record) that must both be shown as not done
     half = variant_run(out, "half")
     half.path.mkdir()
     half.metrics.write_text("{")
     record_failure(variants_path(out), "active_50", {"name": "active_50", "hash": "old"})
-    record_failure(variants_path(out), "half",
-                   {"name": "half", "hash": study.variants["half"].hash, "message": "SolverError: Newton did not converge"})
+    record_failure(
+        variants_path(out),
+        "half",
+        {"name": "half", "hash": study.variants["half"].hash, "message": "SolverError: Newton did not converge"},
+    )
     return out, study, lv
 
 
 def test_report_rebuild_from_results(results_dir):
     out, study, lv = results_dir
     results = collect_results(out, study)
-    assert {n: r.state for n, r in results.items()} == {"healthy": "done", "fibrotic": "done", "basic": "done",
-                                                        "active_50": "done", "surface": "done", "half": "failed"}
+    assert {n: r.state for n, r in results.items()} == {
+        "healthy": "done",
+        "fibrotic": "done",
+        "basic": "done",
+        "active_50": "done",
+        "surface": "done",
+        "half": "failed",
+    }
     path = build_report(out)
     assert path == out / "report.html"
     with open(out / "metrics.csv") as fh:
@@ -374,8 +427,15 @@ def test_report_rebuild_from_results(results_dir):
         verdicts = re.findall(r">(holds|does not hold|not checked)<", row)
         assert verdicts and verdicts[0] == {True: "holds", False: "does not hold", None: "not checked"}[f["holds"]], row
     figs = out / "figures"
-    for name in ("pv_baseline.png", "pv_activation.png", "pv_surface_acute.png", "metrics_vs_activation.png",
-                 "recovery_vs_activation.png", "fiber_stretch_basic.png", "fiber_stretch_surface.png"):
+    for name in (
+        "pv_baseline.png",
+        "pv_activation.png",
+        "pv_surface_acute.png",
+        "metrics_vs_activation.png",
+        "recovery_vs_activation.png",
+        "fiber_stretch_basic.png",
+        "fiber_stretch_surface.png",
+    ):
         assert (figs / name).is_file() and (figs / name).stat().st_size > 5000, name
         assert f"figures/{name}" in text
     # rebuilding reads the same files and recomputes nothing
@@ -418,7 +478,8 @@ def test_every_metric_is_kept_with_its_uncertainty(results_dir):
     sv = {n: lv[n]["sv_ml"] for n in lv}
     fr = (sv["surface"] - sv["fibrotic"]) / (sv["healthy"] - sv["fibrotic"])
     u = (float(surf["u_lv_sv_ml"]) + abs(fr - 1) * U_STORED["sv_ml"] + abs(fr) * U_STORED["sv_ml"]) / abs(
-        sv["healthy"] - sv["fibrotic"])  # fmt: skip
+        sv["healthy"] - sv["fibrotic"]
+    )
     assert float(surf["u_fr_sv_ml"]) == pytest.approx(u, rel=1e-6)
     assert surf["mesh_uncertainty"] == "mesh error not estimated"
     text = (out / "report.html").read_text()
@@ -485,8 +546,11 @@ def test_a_mesh_uncertainty_table_adds_to_the_periodicity_part(results_dir):
     from heartpatch.cli import app
 
     out, study, _ = results_dir
-    table = {"source": "convergence study conv/ (coarse, default, fine)", "default": {"LV": {"sv_ml": 0.5}},
-             "variants": {"basic": {"LV": {"sv_ml": 1.5}}}}  # fmt: skip
+    table = {
+        "source": "convergence study conv/ (coarse, default, fine)",
+        "default": {"LV": {"sv_ml": 0.5}},
+        "variants": {"basic": {"LV": {"sv_ml": 1.5}}},
+    }
     (out / "mesh_uncertainty.json").write_text(json.dumps(table))
     build_report(out)
     with open(out / "metrics.csv") as fh:
@@ -514,9 +578,17 @@ def test_the_benchmark_record_keeps_every_metric(results_dir):
     import pathlib
 
     out, study, _ = results_dir
-    (out / "run.json").write_text(json.dumps({
-        "study": study.name, "preset": None, "jobs": 2, "wall_seconds": 100.0,
-        "variants": {n: {"state": "done", "seconds": 10.0} for n in LV}}))  # fmt: skip
+    (out / "run.json").write_text(
+        json.dumps(
+            {
+                "study": study.name,
+                "preset": None,
+                "jobs": 2,
+                "wall_seconds": 100.0,
+                "variants": {n: {"state": "done", "seconds": 10.0} for n in LV},
+            }
+        )
+    )
     path = pathlib.Path(__file__).resolve().parent.parent / "benchmarks" / "study.py"
     spec = importlib.util.spec_from_file_location("benchmark_study", path)
     mod = importlib.util.module_from_spec(spec)

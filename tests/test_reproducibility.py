@@ -42,8 +42,14 @@ class Runs:
         }
 
     def _start(self, cmd) -> subprocess.Popen:
-        return subprocess.Popen(list(map(str, cmd)), env=self.env, start_new_session=True, text=True,
-                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT)  # fmt: skip
+        return subprocess.Popen(
+            list(map(str, cmd)),
+            env=self.env,
+            start_new_session=True,
+            text=True,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+        )
 
     def result(self, key: str) -> Path:
         p = self.procs[key]
@@ -108,7 +114,11 @@ def test_killed_run_resumes_from_its_checkpoint_and_loses_no_finished_work(runs,
     assert np.allclose(tr["V_LV_mL"], tr["V_0D_LV_mL"], rtol=1e-6)  # the coupling held across the resume
     assert np.ptp(tr["blood_volume_mL"]) / tr["blood_volume_mL"][0] < 1e-7  # and blood was conserved
     assert sorted(p.name for p in (out / "fields").iterdir()) == [  # the last cycle's fields only
-        "cycle01_0.000T.vtu", "cycle01_0.200T.vtu", "cycle01_cellwise.bp", "cycle01_displacement.bp"]
+        "cycle01_0.000T.vtu",
+        "cycle01_0.200T.vtu",
+        "cycle01_cellwise.bp",
+        "cycle01_displacement.bp",
+    ]
     assert stray_temporaries(out) == []
 
     # same result as the uninterrupted run; cycle 1 (restored from the checkpoint) identical to print precision

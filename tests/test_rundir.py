@@ -9,8 +9,14 @@ from heartpatch.units import KPA_TO_MMHG, MM3_TO_ML
 
 def _traces(n=5):
     t = np.linspace(0.0, 1.0, n)
-    return {"t": t, "p_LV": 1.0 + t, "V_LV": 1e5 * (1 + t), "alpha_LV": 50 * t, "q_av": 3e3 * t,
-            "blood_volume": np.full(n, 5e6)}
+    return {
+        "t": t,
+        "p_LV": 1.0 + t,
+        "V_LV": 1e5 * (1 + t),
+        "alpha_LV": 50 * t,
+        "q_av": 3e3 * t,
+        "blood_volume": np.full(n, 5e6),
+    }
 
 
 def test_traces_round_trip_in_solver_units_and_file_in_reported_units(tmp_path):
@@ -67,10 +73,14 @@ def _beats(loops, n=120):
     parts = {k: [] for k in ("t", "p_LV", "V_LV", "q_mv", "q_av")}
     for k, (edv, esv, peak) in enumerate(loops):
         rate = 0.5 * (edv - esv) * 1e3 * np.sin(th)
-        for key, x in (("t", k + th / (2 * np.pi)), ("p_LV", 0.5 * peak * (1 + np.sin(th))),
-                       ("V_LV", 1e3 * (0.5 * (edv + esv) + 0.5 * (edv - esv) * np.cos(th))),
-                       ("q_mv", np.maximum(-rate, 0.0)), ("q_av", np.maximum(rate, 0.0))):
-            parts[key].append(x[0 if k == 0 else 1:])
+        for key, x in (
+            ("t", k + th / (2 * np.pi)),
+            ("p_LV", 0.5 * peak * (1 + np.sin(th))),
+            ("V_LV", 1e3 * (0.5 * (edv + esv) + 0.5 * (edv - esv) * np.cos(th))),
+            ("q_mv", np.maximum(-rate, 0.0)),
+            ("q_av", np.maximum(rate, 0.0)),
+        ):
+            parts[key].append(x[0 if k == 0 else 1 :])
     tr = {k: np.concatenate(v) for k, v in parts.items()}
     tr.update(p_RV=0.3 * tr["p_LV"], V_RV=0.7 * tr["V_LV"], q_tv=tr["q_mv"], q_pv=tr["q_av"])
     return tr, n - 1
@@ -105,7 +115,7 @@ def test_uncertainty_of_an_older_result_is_recomputed_from_its_traces(tmp_path):
     u = rd.uncertainty()
     assert u["LV"] is None and u["RV"] is None and "1 cycle" in u["unknown"]
     # the traces of a run restarted from another's state lack the cycles before the restart
-    rd.write_traces({k: v[-steps - 1:] for k, v in tr.items()})
+    rd.write_traces({k: v[-steps - 1 :] for k, v in tr.items()})
     rd.write_metrics({"metrics": last, "cycles": 3, "steps_last_cycle": steps})
     u = rd.uncertainty()
     assert u["LV"] is None and "previous cycle" in u["unknown"]

@@ -68,8 +68,12 @@ def test_both_paths_reach_the_same_inflated_state(geometry):
     """Pressure then volume control with the default refresh policies: the same state as full Newton; the
     time split adds up."""
     states, stats = [], []
-    for options in (NewtonOptions(reuse_jacobian=False), NewtonOptions(), NewtonOptions(acceleration="anderson"),
-                    NewtonOptions(acceleration="anderson", blr_tolerance=1e-4)):  # fmt: skip
+    for options in (
+        NewtonOptions(reuse_jacobian=False),
+        NewtonOptions(),
+        NewtonOptions(acceleration="anderson"),
+        NewtonOptions(acceleration="anderson", blr_tolerance=1e-4),
+    ):
         mech = CardiacMechanics(geometry, neo_hookean, degree=1)
         solver = BorderedNewton(mech, options)
         inflate(mech, solver, {"LV": 2.0}, steps=3)

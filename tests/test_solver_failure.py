@@ -103,10 +103,12 @@ def test_non_positive_cavity_volume_stops_with_where(heart, monkeypatch):
             in_step["on"] = False
 
     monkeypatch.setattr(hb, "step", stepping)
-    monkeypatch.setattr(hb.mech, "cavity_volumes",
-                        lambda: {"LV": 1.0e5, "RV": -1.0} if in_step["on"] else volumes())  # fmt: skip
-    with pytest.raises(SolverError, match=r"heartbeat failed at t = 0\.0\d+ s \(cycle 1, phase: .*\) even with "
-                                          r"dt = .*: a cavity volume became non-positive"):  # fmt: skip
+    monkeypatch.setattr(hb.mech, "cavity_volumes", lambda: {"LV": 1.0e5, "RV": -1.0} if in_step["on"] else volumes())
+    with pytest.raises(
+        SolverError,
+        match=r"heartbeat failed at t = 0\.0\d+ s \(cycle 1, phase: .*\) even with "
+        r"dt = .*: a cavity volume became non-positive",
+    ):
         hb.run_cycle()
     assert hb.t == 0.0 and hb.result.step_cuts == 3  # 0.05 -> 0.025 -> 0.0125 (< 2 dt_min: give up)
 
@@ -114,8 +116,10 @@ def test_non_positive_cavity_volume_stops_with_where(heart, monkeypatch):
 def test_diverging_run_exits_3_saying_where_and_keeps_the_last_good_state(tmp_path, env):
     """Newton limited to one iteration cannot converge: the step is cut back, then the run stops (exit 3) with
     cycle, time and phase; failure.json and the last good state are written, no metrics, no temporaries."""
-    case = write(tmp_path / "diverge.toml", TINY.replace("degree = 1\n", "degree = 1\nmax_iterations = 1\n")
-                 .replace("dt_min = 0.001", "dt_min = 0.005"))  # fmt: skip
+    case = write(
+        tmp_path / "diverge.toml",
+        TINY.replace("degree = 1\n", "degree = 1\nmax_iterations = 1\n").replace("dt_min = 0.001", "dt_min = 0.005"),
+    )
     out = tmp_path / "out"
     r = cli("run", case, "--out", out, env=env)
     assert r.returncode == 3, r.stderr

@@ -103,8 +103,9 @@ def test_reference_quadrature_on_a_sphere():
 
     assert vols["core"] == pytest.approx(cap(15.0), rel=1e-4)
     assert vols["border_zone"] == pytest.approx(cap(30.0) - cap(15.0), rel=1e-4)
-    fib = quad(lambda s: T.fibrosis_profile(s, 15, 30) * 2 * math.pi * math.sin(s / R_e) / R_e * shell, 0, 30,
-               points=[15])[0]
+    fib = quad(
+        lambda s: T.fibrosis_profile(s, 15, 30) * 2 * math.pi * math.sin(s / R_e) / R_e * shell, 0, 30, points=[15]
+    )[0]
     assert vols["fibrotic"] == pytest.approx(fib, rel=1e-4)
 
     def shell_of(s):  # volume between R_e and R_e + h(s) per unit polar angle
@@ -332,7 +333,7 @@ def test_render_tissue_writes_pictures_and_paraview_files(lv, tmp_path):
         assert p.exists() and p.stat().st_size > 1000
     img = matplotlib.image.imread(tmp_path / "regions.png")[..., :3]
     for label in (T.HEALTHY, T.PATCH_REGION):  # both colours are on the picture (shaded, so approximately)
-        rgb = np.array([int(REGION_COLOURS[label][i:i + 2], 16) / 255 for i in (1, 3, 5)])
+        rgb = np.array([int(REGION_COLOURS[label][i : i + 2], 16) / 255 for i in (1, 3, 5)])
         hue = rgb / rgb.sum()
         close = np.abs(img / np.maximum(img.sum(axis=2, keepdims=True), 1e-6) - hue).sum(axis=2) < 0.05
         assert close.mean() > 0.005

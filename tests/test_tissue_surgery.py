@@ -373,7 +373,8 @@ def test_surface_patch_fibres(lv, patched):
 def test_mesh_operations_in_parallel_match_serial(tmp_path: Path, lv, centre):
     """Thinning and the patch layer on 2 ranks give the same meshes (volumes, tags) as on 1."""
     script = tmp_path / "par.py"
-    script.write_text(textwrap.dedent("""
+    script.write_text(
+        textwrap.dedent("""
         import json, sys
         import numpy as np
         from mpi4py import MPI
@@ -388,10 +389,12 @@ def test_mesh_operations_in_parallel_match_serial(tmp_path: Path, lv, centre):
                "epi": sp.facet_count("EPI")}
         if MPI.COMM_WORLD.rank == 0:
             print(json.dumps(out))
-    """))
+    """)
+    )
     mpiexec = Path(sys.executable).parent / "mpiexec"
-    res = subprocess.run([str(mpiexec), "-n", "2", sys.executable, str(script)], capture_output=True, text=True,
-                         timeout=240)
+    res = subprocess.run(
+        [str(mpiexec), "-n", "2", sys.executable, str(script)], capture_output=True, text=True, timeout=240
+    )
     assert res.returncode == 0, res.stderr[-2000:]
     import json
 

@@ -31,8 +31,11 @@ QDEG = 4
 
 
 def _case(morphology="acute", patch=None, degree=1, **numerics):
-    data = {"geometry": {"resolution": "coarse"}, "numerics": {"degree": degree, **numerics},
-            "infarct": {"morphology": morphology}}  # fmt: skip
+    data = {
+        "geometry": {"resolution": "coarse"},
+        "numerics": {"degree": degree, **numerics},
+        "infarct": {"morphology": morphology},
+    }
     if patch is not None:
         data["patch"] = {"kind": "surface", **patch}
     return CaseConfig.model_validate(data)

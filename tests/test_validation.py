@@ -21,49 +21,79 @@ from heartpatch.errors import ConfigError, MeshError, MissingTagError
 BAD_CASES = {
     "unknown key": ("[material]\nbff = 1.0\n", "unknown key 'material.bff'; did you mean 'b_ff'?"),
     "wrong type": ('[numerics]\ndegree = "two"\n', "numerics.degree: Input should be 1 or 2"),
-    "negative radius": ("[geometry.parameters]\nlv_endo_r_short = -3.0\n",
-                        "geometry.parameters: biv geometry parameter lv_endo_r_short = -3.0 must be a positive length"),
-    "unknown geometry parameter": ("[geometry.parameters]\nrv_wal = 6.0\n",
-                                   "unknown biv parameter 'rv_wal' (did you mean 'rv_wall'?)"),
+    "negative radius": (
+        "[geometry.parameters]\nlv_endo_r_short = -3.0\n",
+        "geometry.parameters: biv geometry parameter lv_endo_r_short = -3.0 must be a positive length",
+    ),
+    "unknown geometry parameter": (
+        "[geometry.parameters]\nrv_wal = 6.0\n",
+        "unknown biv parameter 'rv_wal' (did you mean 'rv_wall'?)",
+    ),
     "nested ellipsoids": ("[geometry.parameters]\nlv_epi_r_short = 20.0\n", "lv_epi_r_short = 20.0 must exceed"),
-    "negative activation": ("[activation]\nalpha_max_rv = -1.0\n",
-                            "activation.alpha_max_rv: Input should be greater than or equal to 0"),
+    "negative activation": (
+        "[activation]\nalpha_max_rv = -1.0\n",
+        "activation.alpha_max_rv: Input should be greater than or equal to 0",
+    ),
     "period shorter than systole": ("[circulation.parameters]\nT = 0.5\n", "must satisfy 0 < t_ed < t_es < T"),
     "twitch beyond the period": ("[circulation.parameters]\nT = 0.7\n", "the ventricular twitch [t_ed, t_ed + 1.8"),
-    "period in ms": ("[circulation.parameters]\nT = 800.0\nt_ed = 200.0\nt_es = 530.0\n",
-                     "T = 800 s; the cycle length is in seconds, allowed 0.1 <= T <= 5 s"),
-    "unknown circulation parameter": ("[circulation.parameters]\nR_ar_sy = 1e-4\n",
-                                      "circulation.parameters: unknown parameter 'R_ar_sy' (did you mean 'R_ar_sys'?)"),
+    "period in ms": (
+        "[circulation.parameters]\nT = 800.0\nt_ed = 200.0\nt_es = 530.0\n",
+        "T = 800 s; the cycle length is in seconds, allowed 0.1 <= T <= 5 s",
+    ),
+    "unknown circulation parameter": (
+        "[circulation.parameters]\nR_ar_sy = 1e-4\n",
+        "circulation.parameters: unknown parameter 'R_ar_sy' (did you mean 'R_ar_sys'?)",
+    ),
     "negative resistance": ("[circulation.parameters]\nR_ven_sys = -1e-5\n", "'R_ven_sys' must be > 0"),
-    "output time outside the cycle": ("[heartbeat]\noutput_times = [0.2, 1.5]\n",
-                                      "heartbeat.output_times are fractions of the period, each in [0, 1)"),
-    "step too coarse for the twitch": ("[heartbeat]\ndt_active = 0.09\ndt_passive = 0.1\n",
-                                       "heartbeat.dt_active = 0.09 s cannot resolve the ventricular twitch"),
+    "output time outside the cycle": (
+        "[heartbeat]\noutput_times = [0.2, 1.5]\n",
+        "heartbeat.output_times are fractions of the period, each in [0, 1)",
+    ),
+    "step too coarse for the twitch": (
+        "[heartbeat]\ndt_active = 0.09\ndt_passive = 0.1\n",
+        "heartbeat.dt_active = 0.09 s cannot resolve the ventricular twitch",
+    ),
     "step order": ("[heartbeat]\ndt_min = 0.1\n", "heartbeat needs dt_min <= dt_active <= dt_passive"),
     "missing mesh file": ('[geometry]\nkind = "file"\npath = "nowhere.msh"\n', "geometry.path: file not found"),
     "missing activation table": ('[activation]\ntable = "nowhere.csv"\n', "activation.table: file not found"),
-    "path without kind file": ('[geometry]\npath = "heart.msh"\n',
-                               "geometry.path is used only with geometry.kind = 'file'"),
+    "path without kind file": (
+        '[geometry]\npath = "heart.msh"\n',
+        "geometry.path is used only with geometry.kind = 'file'",
+    ),
     "LV geometry for the heartbeat": ('[geometry]\nkind = "lv"\n', "geometry.kind = 'lv' has no RV"),
-    "verification-law parameters": ("[material.parameters]\nC = 2.0\n",
-                                    "material.parameters applies to the verification laws"),
-    "unknown law parameter": ('[material]\nlaw = "guccione"\n[material.parameters]\nb_ff = 2.0\n',
-                              "unknown parameter of law 'guccione' 'b_ff' (did you mean 'b_f'?)"),
-    "infarct radii": ("[infarct]\ncore_radius = 20.0\nborder_radius = 10.0\n",
-                      "infarct.border_radius = 10.0 mm must exceed infarct.core_radius = 20.0 mm"),
+    "verification-law parameters": (
+        "[material.parameters]\nC = 2.0\n",
+        "material.parameters applies to the verification laws",
+    ),
+    "unknown law parameter": (
+        '[material]\nlaw = "guccione"\n[material.parameters]\nb_ff = 2.0\n',
+        "unknown parameter of law 'guccione' 'b_ff' (did you mean 'b_f'?)",
+    ),
+    "infarct radii": (
+        "[infarct]\ncore_radius = 20.0\nborder_radius = 10.0\n",
+        "infarct.border_radius = 10.0 mm must exceed infarct.core_radius = 20.0 mm",
+    ),
     "infarct centre off the wall": ("[infarct]\ncentre = [0.0, 0.0, -40.0]\n", "mm from the LV epicardium"),
     "infarct centre under the RV": ("[infarct]\ncentre = [0.0, 38.2, -40.0]\n", "lies under the RV"),
-    "border zone reaching the base": ("[infarct]\nborder_radius = 80.0\n",
-                                      "infarct.border_radius = 80 mm reaches the base (valve plane)"),
-    "surface patch reaching the base": ('[infarct]\n[patch]\nkind = "surface"\nradius = 70.0\n',
-                                        "patch.radius = 70 mm reaches the base"),
+    "border zone reaching the base": (
+        "[infarct]\nborder_radius = 80.0\n",
+        "infarct.border_radius = 80 mm reaches the base (valve plane)",
+    ),
+    "surface patch reaching the base": (
+        '[infarct]\n[patch]\nkind = "surface"\nradius = 70.0\n',
+        "patch.radius = 70 mm reaches the base",
+    ),
     "patch without infarct": ("[patch]\nactivation = 0.5\n", "patch: a patch needs an infarct"),
-    "surface patch with fibers": ('[infarct]\n[patch]\nkind = "surface"\nfibers = "native"\n',
-                                  "patch.fibers applies to transmural patches only"),
+    "surface patch with fibers": (
+        '[infarct]\n[patch]\nkind = "surface"\nfibers = "native"\n',
+        "patch.fibers applies to transmural patches only",
+    ),
     "invalid TOML": ("[geometry\n", "invalid TOML"),
-    "verification law with an infarct": ('[material]\nlaw = "holzapfel_ogden"\n[infarct]\n',
-                                         "verification law without spatial multipliers"),
-}  # fmt: skip
+    "verification law with an infarct": (
+        '[material]\nlaw = "holzapfel_ogden"\n[infarct]\n',
+        "verification law without spatial multipliers",
+    ),
+}
 
 
 @pytest.mark.parametrize("name", list(BAD_CASES))
@@ -94,7 +124,9 @@ def test_inflation_targets_are_validated(tmp_path):
     rv_on_lv = write(tmp_path / "lv.toml", '[geometry]\nkind = "lv"\n[inflation]\nrv_pressure_mmHg = 4.0\n')
     _, _, exc = check(rv_on_lv, "--for", "inflate")
     assert "an RV target (rv_pressure_mmHg / rv_volume_mL) needs an RV" in str(exc)
-    ok = write(tmp_path / "ok.toml", '[geometry]\nkind = "lv"\nresolution = "coarse"\n[inflation]\nlv_pressure_mmHg = 8.0\n')
+    ok = write(
+        tmp_path / "ok.toml", '[geometry]\nkind = "lv"\nresolution = "coarse"\n[inflation]\nlv_pressure_mmHg = 8.0\n'
+    )
     code, output, exc = check(ok, "--for", "inflate")
     assert exc is None and code == 0 and "valid for heartpatch inflate" in output
 
@@ -142,8 +174,11 @@ def test_run_and_inflate_validate_before_building_anything(tmp_path, monkeypatch
     def computing(*args, **kwargs):
         pytest.fail("a computation started before the case was validated")
 
-    for mod, name in ((heartpatch.heart, "build_heart"), (heartpatch.run, "run_case"),
-                      (heartpatch.run, "run_inflation")):  # fmt: skip
+    for mod, name in (
+        (heartpatch.heart, "build_heart"),
+        (heartpatch.run, "run_case"),
+        (heartpatch.run, "run_inflation"),
+    ):
         monkeypatch.setattr(mod, name, computing)
     case = write(tmp_path / "case.toml", "[circulation.parameters]\nt_es = 0.9\n")
     result = runner.invoke(app, ["run", str(case), "--out", str(tmp_path / "out")])
@@ -163,7 +198,9 @@ def _table(tmp_path, text: str) -> Path:
     return write(tmp_path / "case.toml", f'[activation]\ntable = "{path}"\n')
 
 
-GOOD_TABLE = "t_s,alpha_LV_kPa,alpha_RV_kPa\n" + "".join(f"{t:.2f},{50 * t:.3f},{30 * t:.3f}\n" for t in np.arange(0, 1.01, 0.1))
+GOOD_TABLE = "t_s,alpha_LV_kPa,alpha_RV_kPa\n" + "".join(
+    f"{t:.2f},{50 * t:.3f},{30 * t:.3f}\n" for t in np.arange(0, 1.01, 0.1)
+)
 
 
 @pytest.mark.parametrize(
@@ -207,8 +244,14 @@ def lv_box_mesh(path: Path, size: float = 6.0) -> tuple[np.ndarray, np.ndarray, 
 def _vtu(path: Path, points, tets, tris, values) -> Path:
     import meshio
 
-    meshio.write(path, meshio.Mesh(points, [("tetra", tets), ("triangle", tris)],
-                                   cell_data={"gmsh:physical": [np.zeros(len(tets), int), values]}))  # fmt: skip
+    meshio.write(
+        path,
+        meshio.Mesh(
+            points,
+            [("tetra", tets), ("triangle", tris)],
+            cell_data={"gmsh:physical": [np.zeros(len(tets), int), values]},
+        ),
+    )
     path.with_suffix(".json").write_text(json.dumps({"markers": {"LV_ENDO": 1, "EPI": 3, "BASE": 4}}))
     return path
 
@@ -222,8 +265,10 @@ def test_biv_case_on_an_lv_only_mesh_names_the_missing_tag(tmp_path):
     lv_box_mesh(mesh)
     _, _, exc = check(_mesh_case(tmp_path, mesh))
     assert isinstance(exc, MissingTagError) and exc.exit_code == 2 and exc.tag == "RV_ENDO"
-    assert str(exc) == (f"geometry.path {mesh} has no surface tag 'RV_ENDO' (needed by the coupled BiV heartbeat "
-                        "(heartpatch run)); tags present: LV_ENDO=1, EPI=3, BASE=4")  # fmt: skip
+    assert str(exc) == (
+        f"geometry.path {mesh} has no surface tag 'RV_ENDO' (needed by the coupled BiV heartbeat "
+        "(heartpatch run)); tags present: LV_ENDO=1, EPI=3, BASE=4"
+    )
     lv = _mesh_case(tmp_path, mesh, "[inflation]\nlv_pressure_mmHg = 8.0\n")
     code, output, exc = check(lv, "--for", "inflate")  # an LV inflation needs no RV
     assert exc is None and code == 0 and "tags LV_ENDO=1, EPI=3, BASE=4" in output

@@ -188,8 +188,9 @@ class ActivationConfig(Section):
     @classmethod
     def _table_exists(cls, v):
         if v is not None and not Path(v).is_file():
-            raise ValueError(f"activation.table: file not found: {v} (a CSV with columns t_s, alpha_LV_kPa, "
-                             "alpha_RV_kPa)")
+            raise ValueError(
+                f"activation.table: file not found: {v} (a CSV with columns t_s, alpha_LV_kPa, alpha_RV_kPa)"
+            )
         return v
 
 
@@ -308,7 +309,7 @@ class PatchSpec(Section):
 
     @property
     def fiber_orientation(self) -> str:
-        """"native", "circumferential" or "longitudinal" (transmural), "epicardial" (surface)."""
+        """ "native", "circumferential" or "longitudinal" (transmural), "epicardial" (surface)."""
         if self.kind == "surface":
             return "epicardial"
         return self.fibers or "circumferential"

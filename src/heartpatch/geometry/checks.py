@@ -156,8 +156,10 @@ def validate_mesh(mesh, source: str) -> MeshReport:
     if mesh.topology.cell_type != dolfinx.mesh.CellType.tetrahedron or mesh.geometry.dim != 3:
         raise MeshError(f"{source}: only 3D tetrahedral meshes are supported (got {mesh.topology.cell_type.name})")
     if mesh.geometry.cmaps[0].degree != 1:
-        raise MeshError(f"{source}: only linear (4-node) tetrahedra are supported (got degree "
-                        f"{mesh.geometry.cmaps[0].degree}); export the mesh with first-order elements")  # fmt: skip
+        raise MeshError(
+            f"{source}: only linear (4-node) tetrahedra are supported (got degree "
+            f"{mesh.geometry.cmaps[0].degree}); export the mesh with first-order elements"
+        )
     report = check_mesh(mesh)
     if not report.valid:
         raise MeshError(
@@ -227,9 +229,15 @@ def element_sizes(geometry: Geometry, centre, radius: float, outside_radius: flo
             return float(fn(v)) if len(v) else math.nan
 
         result = ElementSizes(
-            float(radius), outside_radius, int(len(a)), int(len(b)), stat(a, np.median), stat(a, np.max),
-            stat(b, np.median), stat(b, np.min),
-        )  # fmt: skip
+            float(radius),
+            outside_radius,
+            int(len(a)),
+            int(len(b)),
+            stat(a, np.median),
+            stat(a, np.max),
+            stat(b, np.median),
+            stat(b, np.min),
+        )
     return mesh.comm.bcast(result, root=0)
 
 
@@ -263,8 +271,7 @@ def summary(geometry: Geometry) -> dict[str, Any]:
         "quality_mean": report.quality_mean,
         "components": report.num_components,
         "cavity_volumes_ml": cavities,
-        "myocardial_volume_ml": mesh.comm.allreduce(
-            float(np.abs(_local_cell_volumes(mesh)).sum()), op=MPI.SUM) * 1e-3,  # fmt: skip
+        "myocardial_volume_ml": mesh.comm.allreduce(float(np.abs(_local_cell_volumes(mesh)).sum()), op=MPI.SUM) * 1e-3,
         "tags": {name: geometry.facet_count(name) for name in geometry.markers},
         "grading": (geometry.parameters or {}).get("grading"),
     }

@@ -28,8 +28,17 @@ from heartpatch.errors import ConfigError, HeartpatchError, MeshError
 import heartpatch.geometry.cache as cache
 from heartpatch.geometry.io import cell_partitioner, gmsh_session, name_mesh_and_tags, raise_on_all_ranks
 from heartpatch.geometry.model import (
-    CELL_MARKERS, MARKERS, BiVParameters, Ellipsoid, Geometry, Grading, LVParameters, free_wall_direction,
-    geometry_hash, mesh_size, resolve_grading,
+    CELL_MARKERS,
+    MARKERS,
+    BiVParameters,
+    Ellipsoid,
+    Geometry,
+    Grading,
+    LVParameters,
+    free_wall_direction,
+    geometry_hash,
+    mesh_size,
+    resolve_grading,
 )
 
 _PLANE_TOL = 1e-5  # mm: a sampled surface lies in the base plane when all its points are this close
@@ -88,9 +97,7 @@ def _generated_geometry(params, resolution: str, comm: MPI.Comm, cache_dir, grad
     """Read the mesh from the cache, or generate it and store it there atomically."""
     grading = resolve_grading(params, resolution, grading)
     key = geometry_hash(params.kind, params, resolution, grading)
-    return cache.cached_geometry(
-        key, comm, cache_dir, lambda: _mesh_with_gmsh(params, resolution, comm, key, grading)
-    )
+    return cache.cached_geometry(key, comm, cache_dir, lambda: _mesh_with_gmsh(params, resolution, comm, key, grading))
 
 
 def _mesh_with_gmsh(params, resolution: str, comm: MPI.Comm, key: str, grading: Grading | None = None) -> Geometry:

@@ -154,14 +154,16 @@ def read_geometry(directory: str | Path, comm: MPI.Comm = MPI.COMM_WORLD) -> Geo
         cell_tags = xdmf.read_meshtags(mesh, name="cell_tags")
     name_mesh_and_tags(mesh, facet_tags, cell_tags)
     return Geometry(
-        mesh, facet_tags, cell_tags,
+        mesh,
+        facet_tags,
+        cell_tags,
         markers={k: int(v) for k, v in meta["markers"].items()},
         kind=meta["kind"],
         parameters=meta["parameters"],
         mesh_hash=meta["mesh_hash"],
         landmarks=meta["landmarks"],
         cell_markers={k: int(v) for k, v in meta.get("cell_markers", CELL_MARKERS).items()},
-    )  # fmt: skip
+    )
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -231,10 +233,16 @@ def load_mesh(
     name_mesh_and_tags(mesh, facet_tags, cell_tags)
     digest = comm.bcast(file_hash(path) if comm.rank == 0 else None, root=0)
     geometry = Geometry(
-        mesh, facet_tags, cell_tags, new_markers, "user",
+        mesh,
+        facet_tags,
+        cell_tags,
+        new_markers,
+        "user",
         parameters={"path": str(path.resolve()), "format": suffix.lstrip(".")},
-        mesh_hash=digest, landmarks={}, cell_markers=cell_names or dict(CELL_MARKERS),
-    )  # fmt: skip
+        mesh_hash=digest,
+        landmarks={},
+        cell_markers=cell_names or dict(CELL_MARKERS),
+    )
     geometry.landmarks = landmarks_from_surfaces(geometry)
     return geometry
 
@@ -271,8 +279,10 @@ def _marker_map(names: dict[str, int], markers, facet_tags, mesh, source: str) -
     for name, ref in markers.items():
         if isinstance(ref, str):
             if _normalize(ref) not in by_name:
-                raise MeshError(f"{source}: markers['{name}'] = '{ref}' is not a surface name in the file "
-                                f"(names: {sorted(by_name) or 'none'})")  # fmt: skip
+                raise MeshError(
+                    f"{source}: markers['{name}'] = '{ref}' is not a surface name in the file "
+                    f"(names: {sorted(by_name) or 'none'})"
+                )
             ref = by_name[_normalize(ref)]
         if int(ref) not in present:
             raise MeshError(f"{source}: markers['{name}'] = {ref} but no facet has that tag (tags: {present})")
@@ -378,8 +388,7 @@ def _read_xdmf(path: Path, comm: MPI.Comm):
     except RuntimeError as exc:
         raise MeshError(f"cannot read XDMF '{path}': {exc}") from None
     if cell_tags is None:
-        cells = np.arange(mesh.topology.index_map(3).size_local + mesh.topology.index_map(3).num_ghosts,
-                          dtype=np.int32)  # fmt: skip
+        cells = np.arange(mesh.topology.index_map(3).size_local + mesh.topology.index_map(3).num_ghosts, dtype=np.int32)
         cell_tags = dolfinx.mesh.meshtags(mesh, 3, cells, CELL_MARKERS["MYOCARDIUM"])
     return mesh, facet_tags, cell_tags, {}, {}
 

@@ -108,9 +108,7 @@ class _Parameters:
         overrides = dict(overrides or {})
         unknown = sorted(set(overrides) - set(cls.names()))
         if unknown:
-            raise ConfigError(
-                f"unknown {cls.kind} geometry parameter(s) {unknown}; allowed: {', '.join(cls.names())}"
-            )
+            raise ConfigError(f"unknown {cls.kind} geometry parameter(s) {unknown}; allowed: {', '.join(cls.names())}")
         try:
             values = {k: float(v) for k, v in overrides.items()}
         except (TypeError, ValueError) as exc:
@@ -190,9 +188,15 @@ class BiVParameters(_Parameters):
     def validate(self) -> None:
         """Raise ConfigError unless the four ellipsoids make a BiV with an RV crescent around the septum."""
         self._positive(
-            "lv_endo_r_short", "lv_endo_r_long", "lv_epi_r_short", "lv_epi_r_long", "rv_endo_r_x",
-            "rv_endo_r_y", "rv_endo_r_long", "rv_wall",
-        )  # fmt: skip
+            "lv_endo_r_short",
+            "lv_endo_r_long",
+            "lv_epi_r_short",
+            "lv_epi_r_long",
+            "rv_endo_r_x",
+            "rv_endo_r_y",
+            "rv_endo_r_long",
+            "rv_wall",
+        )
         self._greater("lv_epi_r_short", "lv_endo_r_short")
         self._greater("lv_epi_r_long", "lv_endo_r_long")
         if self.rv_offset < 0:
@@ -408,8 +412,9 @@ class Grading:
             )
         radius = number("graded_radius", default_graded_radius() if self.graded_radius is None else self.graded_radius)
         default_distance = max((remote - fine) / GRADING_SLOPE, fine)
-        distance = number("grading_distance", default_distance if self.grading_distance is None
-                          else self.grading_distance)  # fmt: skip
+        distance = number(
+            "grading_distance", default_distance if self.grading_distance is None else self.grading_distance
+        )
         if self.refine_centre is None:
             centre = tuple(float(c) for c in lv_free_wall_mid(params))
         else:
@@ -499,9 +504,12 @@ class Geometry:
         ids = tuple(self.markers[n] for n in names)
         subdomain_id: Any = "everywhere" if not ids else (ids[0] if len(ids) == 1 else ids)
         return ufl.Measure(
-            "ds", domain=self.mesh, subdomain_data=self.facet_tags, subdomain_id=subdomain_id,
+            "ds",
+            domain=self.mesh,
+            subdomain_data=self.facet_tags,
+            subdomain_id=subdomain_id,
             metadata=metadata or {},
-        )  # fmt: skip
+        )
 
     def facet_count(self, name: str) -> int:
         """Global number of facets tagged ``name``."""
