@@ -24,7 +24,7 @@ LAYERS: dict[str, int] = {
     # 0: vocabulary: errors, units and the TOML schemas of every section
     "errors": 0, "units": 0, "config": 0,
     # 1: array-level mesh tools, files, and the models that need no mesh
-    "meshkit": 1, "fields": 1, "output": 1, "checkpoint": 1,
+    "meshkit": 1, "fields": 1, "output": 1, "outdir": 1, "checkpoint": 1,
     "activation": 1, "circulation": 1, "constitutive": 1, "metrics": 1,
     # 2: the mesh, and the run directory's file contract
     "geometry": 2, "rundir": 2,

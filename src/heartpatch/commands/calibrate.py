@@ -62,6 +62,9 @@ def register(app: typer.Typer) -> None:
         table to merge into a case),
         passive.json (targets, residuals, provenance), klotz_fit.csv and klotz_fit.png.
         """
+        from heartpatch.outdir import check_output_dir
+
+        check_output_dir(out)
         from heartpatch.calibration import EDPoint, PassiveFitOptions, PassiveTargets, run_passive_calibration
 
         cfg = _case(case, resolution, degree)
@@ -100,6 +103,9 @@ def register(app: typer.Typer) -> None:
         activation.png, targets.csv, inverse.csv and, for the default 0D targets, initial_state.npz (restart
         checkpoint on the calibrated cycle) and healthy.toml (a case using all of it).
         """
+        from heartpatch.outdir import check_output_dir
+
+        check_output_dir(out)
         from heartpatch.calibration import run_activation_calibration
 
         cfg = _case(case, resolution, degree, material)

@@ -29,6 +29,9 @@ def register(app: typer.Typer) -> None:
         out: Path = typer.Option(Path("circulation_out"), "--out", help="Output directory."),
     ):
         """Run the closed-loop 0D circulation with 0D elastance ventricles and report LV/RV function."""
+        from heartpatch.outdir import check_output_dir
+
+        check_output_dir(out)
         from rich.console import Console
         from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 

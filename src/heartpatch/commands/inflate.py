@@ -27,7 +27,9 @@ def register(app: typer.Typer) -> None:
         pv.csv, pv.png, summary.json and displacement/lambda_f fields for ParaView (.bp, ADIOS2 VTX reader).
         """
         from heartpatch.config import CaseConfig, load_case, with_overrides
+        from heartpatch.outdir import check_output_dir
 
+        check_output_dir(out)
         cfg = load_case(case) if case is not None else CaseConfig()
         cfg = with_overrides(
             cfg,

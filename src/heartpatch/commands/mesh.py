@@ -84,6 +84,9 @@ def register(app: typer.Typer) -> None:
             return
         if out is None:
             raise ConfigError("--out DIR is required (where the geometry is written)")
+        from heartpatch.outdir import check_output_dir
+
+        check_output_dir(out)
 
         base = None
         if preset is not None:

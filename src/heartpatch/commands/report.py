@@ -18,6 +18,9 @@ def register(app: typer.Typer) -> None:
         """
         from rich.console import Console
 
+        from heartpatch.outdir import check_output_dir
+
+        check_output_dir(out, "DIR")
         from heartpatch.report import rebuild_and_summarise
 
         rebuild_and_summarise(out, Console(stderr=True))

@@ -21,6 +21,9 @@ def register(app: typer.Typer) -> None:
         Writes metrics.json (EDV, ESV, SV, EF, stroke work, peak pressure per ventricle), traces.csv,
         pv_loops.png, 3D fields for ParaView (fields/*.bp) and checkpoint.npz for restarts.
         """
+        from heartpatch.outdir import check_output_dir
+
+        check_output_dir(out)
         from heartpatch.config import load_case, with_overrides
         from heartpatch.run import run_case
 

@@ -20,6 +20,9 @@ def register(app: typer.Typer) -> None:
         """
         from rich.console import Console
 
+        from heartpatch.outdir import check_output_dir
+
+        check_output_dir(out)
         from heartpatch.config import CaseConfig, load_case, with_overrides
         from heartpatch.heart import build_anatomy
         from heartpatch.render import render_tissue

@@ -3,8 +3,10 @@
 ``spec``     the study TOML file: schema, variant resolution (base, extends, grids, presets, start_from), the
              cache hashes, the built-in studies (``paper``: the 22 variants of SPEC 10)
 ``store``    the results directory: finished variants, work directories, failure records, study.json, run.json
-``runner``   every variant in its own process (``python -m heartpatch.study --worker JOB``), on this machine or
-             on a Dask cluster, with a live progress table
+``claim``    one writer per variant: the claim file ``variants/<name>.lock`` (pid, start time, host, lease)
+``worker``   the process of one variant (``python -m heartpatch.study --worker JOB``), which stops at its next
+             step when its runner is gone, on a signal, or when its claim is lost
+``runner``   every variant in its own process, on this machine or on a Dask cluster, with a live progress table
 """
 
 from heartpatch.study.runner import (
@@ -13,6 +15,7 @@ from heartpatch.study.runner import (
     execute_job,
     make_job,
     progress_table,
+    resume_command,
     run_study,
     worker_command,
     worker_main,
@@ -61,6 +64,6 @@ __all__ = [
     "Study", "StudyFailedError", "StudyFile", "StudyMeta", "Variant", "VariantSpec", "VariantState", "VariantTraits",
     "builtin_studies", "deep_merge", "execute_job", "expand_grid", "failure_record", "finished_record", "load_study",
     "make_job", "mesh_key", "nested", "parse_study", "plan_study", "progress_table", "read_base_case",
-    "read_run_json", "read_study_json", "run_study", "study_path", "validate_variants", "variant_dir", "variant_hash",
+    "read_run_json", "read_study_json", "resume_command", "run_study", "study_path", "validate_variants", "variant_dir", "variant_hash",
     "variant_run", "work_dir", "worker_command", "worker_main", "write_study_json",
 ]  # fmt: skip

@@ -2,7 +2,7 @@
 
 import sys
 
-from heartpatch.study.runner import worker_main
+from heartpatch.study.worker import worker_main
 
 if len(sys.argv) == 3 and sys.argv[1] == "--worker":
     sys.exit(worker_main(sys.argv[2]))

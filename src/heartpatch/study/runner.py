@@ -9,29 +9,26 @@ others carry on; a variant with ``start_from`` waits for the variant whose final
 
 from __future__ import annotations
 
-import json
 import os
+import shlex
 import shutil
 import signal
 import subprocess
 import sys
 import threading
 import time
-import traceback
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
-from mpi4py import MPI
-
 import heartpatch
-from heartpatch.config import CaseConfig, validate
 from heartpatch.errors import ConfigError, HeartpatchError
-from heartpatch.study.spec import Study, Variant
+from heartpatch.study.claim import REFRESH_SECONDS, Claim, describe, this_process, try_claim
+from heartpatch.study.spec import Study, Variant, study_path
 from heartpatch.study.store import (
-    StatusFile,
-    clear_status,
     error_message,
+    error_type,
+    failure_record,
     finished_record,
     is_finished,
     log_path,
@@ -43,12 +40,14 @@ from heartpatch.study.store import (
     variant_run,
     variants_path,
     work_dir,
-    write_error,
     write_job,
     write_run_json,
     write_study_json,
 )
-from heartpatch.run import run_case
+from heartpatch.study.worker import worker_main
+
+__all__ = ["StudyFailedError", "VariantState", "execute_job", "make_job", "progress_table", "resume_command",
+           "run_study", "worker_command", "worker_main"]  # fmt: skip
 
 
 class StudyFailedError(HeartpatchError):
@@ -74,6 +73,7 @@ def make_job(variant: Variant, out: str | Path, ranks: int = 1) -> dict:
         "start_from": variant.start_from,
         "restart": None if variant.start_from is None
         else str(variant_run(out, variant.start_from).checkpoint.resolve()),
+        "queued_at": time.time(),
     }
 
 
@@ -91,34 +91,80 @@ def worker_command(job_file: Path, ranks: int = 1) -> list[str]:
     return cmd
 
 
-def execute_job(job: dict, stop: threading.Event | None = None, on_start=None) -> dict:
-    """Compute one variant in a child process and publish it atomically; returns its outcome.
+def execute_job(job: dict, stop: threading.Event | None = None, on_start=None, on_wait=None) -> dict:
+    """Claim one variant, compute it in a child process and publish it atomically; returns its outcome.
 
-    The work directory ``<name>.tmp-<case hash>`` survives a crash or an interruption, and the next attempt
-    resumes from its checkpoint (:func:`heartpatch.run.run_case` with ``resume=True``). If the previous
-    finished result has the same physics (only the cycle budget or the output times changed), the attempt starts
-    from a copy of it. Runs in a thread of the local runner or in a Dask worker (no shared state but the files).
+    The variant is first claimed (:mod:`heartpatch.study.claim`): while another live process holds it, this
+    waits (``on_wait(name, "held by pid N on host H")``), and if that process finished it meanwhile the
+    outcome is its result ("cached"; a failure it recorded after this job was queued is not repeated). The work
+    directory ``<name>.tmp-<case hash>`` survives a crash or an interruption, and the next attempt resumes from
+    its checkpoint (:func:`heartpatch.run.run_case` with ``resume=True``). If the previous finished result has
+    the same physics (only the cycle budget or the output times changed), the attempt starts from a copy of it.
+    The worker watches this process and stops at its next step when it is gone
+    (:mod:`heartpatch.study.worker`). Runs in a thread of the local runner or in a Dask worker (no shared state
+    but the files).
 
-    Returns ``{"name", "state": "done" | "failed" | "interrupted", "seconds", "message"}``.
+    Returns ``{"name", "state": "done" | "failed" | "interrupted" | "cached", "seconds", "message"}``.
     """
     name = job["name"]
     vdir = Path(job["variants_dir"])
+    t0 = time.perf_counter()
+    while True:
+        if stop is not None and stop.is_set():
+            return {"name": name, "state": "interrupted", "seconds": None, "message": "interrupted"}
+        claim = try_claim(vdir, name, what=f"variant {name} of {' '.join(sys.argv)}")
+        if isinstance(claim, Claim):
+            break
+        if on_wait is not None:
+            on_wait(name, describe(claim))
+        time.sleep(1.0)
+    try:
+        outcome = _already_done(vdir, job)
+        if outcome is not None:
+            return outcome
+        return _compute(job, vdir, claim, stop, on_start, t0)
+    finally:
+        claim.release()
+
+
+def _already_done(vdir: Path, job: dict) -> dict | None:
+    """The outcome of a variant another runner finished (or failed) since this job was queued, else None."""
+    out, name = vdir.parent, job["name"]
+    rec = finished_record(out, name)
+    if rec is not None and rec.get("hash") == job["hash"]:
+        return {"name": name, "state": "cached", "seconds": rec.get("wall_seconds"),
+                "message": f"computed by another runner (host {rec.get('host')})"}  # fmt: skip
+    fail = failure_record(out, name)
+    if fail is not None and fail.get("hash") == job["hash"] and fail.get("finished_at", 0) >= job.get("queued_at", 0):
+        return {"name": name, "state": "failed", "seconds": fail.get("wall_seconds"),
+                "message": f"{fail.get('message')} (failed in another runner)"}  # fmt: skip
+    return None
+
+
+def _compute(job: dict, vdir: Path, claim: Claim, stop, on_start, t0: float) -> dict:
+    name = job["name"]
     tmp = prepare_work_dir(vdir, name, job["case_hash"], job["max_cycles"])
+    job = {**job, "runner": this_process(), "claim": {"path": str(claim.path), "token": claim.token}}
     job_file = write_job(tmp, job)
     env = dict(os.environ)
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         env.setdefault(var, "1")
-    t0 = time.perf_counter()
     with open(log_path(tmp), "a") as log:
         log.write(f"\n=== {time.strftime('%Y-%m-%d %H:%M:%S')} {' '.join(worker_command(job_file, job['ranks']))}\n")
         log.flush()
         proc = subprocess.Popen(worker_command(job_file, job["ranks"]), stdout=log, stderr=subprocess.STDOUT,
                                 stdin=subprocess.DEVNULL, env=env, start_new_session=True)  # fmt: skip
+        claim.add_process(proc.pid)
         if on_start is not None:
             on_start(name, proc)
-        rc = proc.wait()
+        while True:
+            try:
+                rc = proc.wait(timeout=REFRESH_SECONDS)
+                break
+            except subprocess.TimeoutExpired:
+                claim.refresh()
     seconds = time.perf_counter() - t0
-    if stop is not None and stop.is_set():
+    if (stop is not None and stop.is_set()) or (rc == 130 and error_type(tmp) == "Interrupted"):
         return {"name": name, "state": "interrupted", "seconds": seconds, "message": "interrupted"}
     if rc == 0 and is_finished(tmp):
         record = {
@@ -137,39 +183,9 @@ def execute_job(job: dict, stop: threading.Event | None = None, on_start=None) -
     message = error_message(tmp, rc)
     record_failure(vdir, name, {
         "name": name, "hash": job["hash"], "message": message, "returncode": rc, "log": str(log_path(tmp)),
-        "wall_seconds": seconds, "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
+        "wall_seconds": seconds, "finished": time.strftime("%Y-%m-%dT%H:%M:%S"), "finished_at": time.time(),
     })  # fmt: skip
     return {"name": name, "state": "failed", "seconds": seconds, "message": message}
-
-
-def worker_main(job_file: str | Path) -> int:
-    """Entry point of a variant's process: run its case in its work directory; errors go to ``error.json``."""
-    job_file = Path(job_file)
-    tmp = job_file.parent
-    comm = MPI.COMM_WORLD
-    job = json.loads(job_file.read_text())
-    status = StatusFile(tmp, comm.rank == 0, int(job["data"].get("heartbeat", {}).get("max_cycles", 0)))
-    try:
-        cfg = validate(CaseConfig, job["data"], source=f"variant '{job['name']}'")
-        status.update(stage="building", max_cycles=cfg.heartbeat.max_cycles)
-        run_case(cfg, tmp, comm, restart=job.get("restart"), resume=True, progress=status.progress)
-        return 0
-    except BaseException as exc:  # every failure is recorded for the study table
-        if comm.rank == 0:
-            user = isinstance(exc, HeartpatchError)
-            write_error(tmp, {
-                "type": type(exc).__name__,
-                "message": str(exc) if user or str(exc) else repr(exc),
-                "traceback": None if user else traceback.format_exc(),
-            })  # fmt: skip
-        traceback.print_exc()
-        if isinstance(exc, KeyboardInterrupt):
-            return 130
-        if isinstance(exc, HeartpatchError):
-            return exc.exit_code
-        if comm.size > 1:
-            comm.Abort(1)
-        return 1
 
 
 # ==============================================================================================================
@@ -182,14 +198,14 @@ class VariantState:
     name: str
     label: str
     group: str
-    state: str = "queued"  # queued | running | done | failed | cached | interrupted
+    state: str = "queued"  # queued | waiting (held by another runner) | running | done | failed | cached | interrupted
     detail: str = ""
     seconds: float | None = None
     message: str = ""
     started: float | None = None
 
 
-_STYLE = {"queued": "dim", "running": "bold blue", "done": "green", "cached": "cyan", "failed": "bold red",
+_STYLE = {"queued": "dim", "waiting": "magenta", "running": "bold blue", "done": "green", "cached": "cyan", "failed": "bold red",
           "interrupted": "yellow"}  # fmt: skip
 
 
@@ -251,13 +267,18 @@ def _dask_client(scheduler: str, study: Study, ranks: int):
 
 
 def run_study(study: Study, out: str | Path, jobs: int = 2, ranks_per_job: int = 1, scheduler: str | None = None,
-              only: list[str] | None = None, console=None) -> dict[str, VariantState]:  # fmt: skip
+              only: list[str] | None = None, console=None, command: str | None = None,
+              ) -> dict[str, VariantState]:  # fmt: skip
     """Run every variant of ``study`` (or of ``only``) that is not cached in ``out``; returns their final states.
 
     ``jobs`` variants run at a time as child processes (each on ``ranks_per_job`` MPI ranks), or, with
     ``scheduler`` (a Dask scheduler address or "slurm"), as tasks of a Dask cluster that share ``out`` through
     the file system. A failed variant is recorded (``variants/<name>.failed.json``) and the others carry on.
-    Ctrl-C stops the running variants (their checkpoints stay for the next run) and re-raises.
+    Each variant is claimed first (one writer per variant, :mod:`heartpatch.study.claim`): one that another
+    live runner holds waits ("held by pid N on host H") and is taken as that runner left it. Ctrl-C, SIGTERM or
+    SIGHUP stop the running variants at their next step (their checkpoints stay for the next run), print
+    ``command`` (default :func:`resume_command`) to resume, and raise KeyboardInterrupt; a runner killed outright
+    takes its workers with it (they watch it, :mod:`heartpatch.study.worker`).
     """
     from rich.console import Console
     from rich.live import Live
@@ -278,8 +299,6 @@ def run_study(study: Study, out: str | Path, jobs: int = 2, ranks_per_job: int =
         elif p == "resume":
             states[n].detail = "will resume"
     todo = [study.variants[n] for n, p in plan.items() if p != "cached"]
-    for v in todo:
-        clear_status(work_dir(out, v))
     t_start = time.time()
     title = f"study {study.name}" + (f" (preset {study.preset})" if study.preset else "")
     stop = threading.Event()
@@ -291,6 +310,9 @@ def run_study(study: Study, out: str | Path, jobs: int = 2, ranks_per_job: int =
             procs[name] = proc
         states[name].state, states[name].started, states[name].detail = "running", time.time(), "starting"
 
+    def on_wait(name, held):
+        states[name].state, states[name].detail = "waiting", held
+
     client = cluster = pool = None
     futures = {}
     if scheduler is None:
@@ -301,7 +323,7 @@ def run_study(study: Study, out: str | Path, jobs: int = 2, ranks_per_job: int =
     def submit(v: Variant) -> None:
         job = make_job(v, out, ranks_per_job)
         if pool is not None:
-            futures[v.name] = pending[v.name] = pool.submit(execute_job, job, stop, on_start)
+            futures[v.name] = pending[v.name] = pool.submit(execute_job, job, stop, on_start, on_wait)
         else:
             futures[v.name] = pending[v.name] = client.submit(execute_job, job, key=f"{v.name}-{v.hash}", pure=False)
 
@@ -320,6 +342,7 @@ def run_study(study: Study, out: str | Path, jobs: int = 2, ranks_per_job: int =
                                       "drop it from --only)")  # fmt: skip
             continue
         submit(v)
+    restore = _signals_interrupt()
     try:
         with Live(progress_table(states, title), console=console, refresh_per_second=2, transient=False) as live:
             while pending or waiting:
@@ -333,7 +356,8 @@ def run_study(study: Study, out: str | Path, jobs: int = 2, ranks_per_job: int =
                 for name, fut in list(pending.items()):
                     st = states[name]
                     if not fut.done():
-                        _refresh_running(st, work_dir(out, study.variants[name]))
+                        if st.state != "waiting":
+                            _refresh_running(st, work_dir(out, study.variants[name]))
                         continue
                     del pending[name]
                     try:
@@ -360,11 +384,19 @@ def run_study(study: Study, out: str | Path, jobs: int = 2, ranks_per_job: int =
             live.update(progress_table(states, title))
     except KeyboardInterrupt:
         stop.set()
+        with lock:
+            n_running = sum(p.poll() is None for p in procs.values())
+        console.print(f"[yellow]interrupted[/]: stopping {n_running} running variant(s) at their next step "
+                      "(Ctrl-C again kills them at once)")  # fmt: skip
         _stop_processes(procs, lock)
         for name in [*pending, *waiting]:
             states[name].state = "interrupted"
+        console.print("finished variants are kept and the stopped ones resume from their last finished cycle; "
+                      "resume with:", soft_wrap=True)  # fmt: skip
+        console.print(command or resume_command(study, out), soft_wrap=True, markup=False, highlight=False)
         raise
     finally:
+        restore()
         if pool is not None:
             pool.shutdown(wait=True, cancel_futures=True)
         if client is not None:
@@ -387,8 +419,40 @@ def _done_detail(out: Path, name: str) -> str:
     return f"{cycles} cycles" + ("" if err is None else f", periodicity {err:.1e}") + ("" if periodic else " (not periodic)")
 
 
-def _stop_processes(procs: dict, lock: threading.Lock, grace: float = 10.0) -> None:
-    """SIGINT to each running variant's process group (its own session), SIGKILL after ``grace`` seconds."""
+def resume_command(study: Study, out: str | Path, only: list[str] | None = None) -> str:
+    """The command that resumes ``study`` in ``out`` (printed when a run is interrupted)."""
+    try:
+        builtin = not Path(study.source).is_file() or Path(study.source) == study_path(study.name)
+    except ConfigError:  # a study file named like no built-in study
+        builtin = False
+    parts = ["heartpatch", "study", study.name if builtin else study.source, "--out", str(out)]
+    if study.preset:
+        parts += ["--preset", study.preset]
+    if only:
+        parts += ["--only", ",".join(only)]
+    return shlex.join(parts)
+
+
+def _signals_interrupt():
+    """SIGTERM and SIGHUP raise KeyboardInterrupt in the main thread (as Ctrl-C does); returns the restorer."""
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+
+    def handler(signum, frame):
+        raise KeyboardInterrupt(signal.Signals(signum).name)
+
+    old = {sig: signal.signal(sig, handler) for sig in (signal.SIGTERM, signal.SIGHUP)}
+
+    def restore():
+        for sig, h in old.items():
+            signal.signal(sig, h)
+
+    return restore
+
+
+def _stop_processes(procs: dict, lock: threading.Lock, grace: float = 60.0) -> None:
+    """SIGINT to each running variant's process group (its own session): the worker stops at its next step
+    (:mod:`heartpatch.study.worker`); SIGKILL after ``grace`` seconds, or at once on a second Ctrl-C."""
     with lock:
         running = [p for p in procs.values() if p.poll() is None]
     for p in running:
@@ -397,14 +461,21 @@ def _stop_processes(procs: dict, lock: threading.Lock, grace: float = 10.0) -> N
         except ProcessLookupError:
             pass
     deadline = time.time() + grace
+    try:
+        for p in running:
+            try:
+                p.wait(timeout=max(0.1, deadline - time.time()))
+            except subprocess.TimeoutExpired:
+                pass
+    except KeyboardInterrupt:
+        pass
     for p in running:
-        try:
-            p.wait(timeout=max(0.1, deadline - time.time()))
-        except subprocess.TimeoutExpired:
+        if p.poll() is None:
             try:
                 os.killpg(p.pid, signal.SIGKILL)
             except ProcessLookupError:
                 pass
+            p.wait()
 
 
 def _write_run_json(out: Path, study: Study, states: dict[str, VariantState], seconds: float, jobs: int, ranks: int,

@@ -230,6 +230,12 @@ def write_error(work: Path, record: dict) -> Path:
     return atomic_write_json(work / ERROR, record)
 
 
+def error_type(work: Path) -> str | None:
+    """The type of what stopped the worker in ``work`` (``error.json``), e.g. "Interrupted", or None."""
+    err = _read_json(work / ERROR)
+    return None if err is None else err.get("type")
+
+
 def error_message(work: Path, rc: int) -> str:
     """Why the worker in ``work`` failed: its ``error.json``, else its exit code and the tail of its log."""
     err = _read_json(work / ERROR)
