@@ -6,9 +6,9 @@ existing ancestor is a directory we may write to); and it is writable. Otherwise
 ``error:`` line, exit code 2). Nothing is created here (a command refused later for another reason leaves no
 empty directory behind).
 
-Writability of an existing directory is tested for real (a temporary file is created and removed: this also
-catches a read-only file system); for a directory still to be created the ancestor's permission bits are asked
-(``os.access``), which root bypasses, so as root a path below a *file* is the case that is refused.
+Writability is tested for real in the directory or, for one still to be created, in its nearest existing
+ancestor (a temporary file is created and removed: this catches a read-only file system, also for root), after
+the permission bits (``os.access``, which root bypasses).
 """
 
 from __future__ import annotations
@@ -27,18 +27,25 @@ def check_output_dir(path: str | Path, option: str = "--out") -> Path:
     if p.exists():
         if not p.is_dir():
             raise ConfigError(f"{where}: exists and is not a directory (give a directory for the results)")
-        try:
-            fd, probe = tempfile.mkstemp(dir=p, prefix=".heartpatch-write-test-")
-        except OSError as exc:
-            raise ConfigError(f"{where}: directory is not writable ({exc.strerror or exc})") from None
-        os.close(fd)
-        os.unlink(probe)
+        if not _can_write_in(p):
+            raise ConfigError(f"{where}: directory is not writable")
         return p
     ancestor = p.absolute().parent
     while not ancestor.exists() and ancestor != ancestor.parent:
         ancestor = ancestor.parent
     if not ancestor.is_dir():
         raise ConfigError(f"{where}: cannot be created: {ancestor} is not a directory")
-    if not os.access(ancestor, os.W_OK | os.X_OK):
+    if not os.access(ancestor, os.W_OK | os.X_OK) or not _can_write_in(ancestor):
         raise ConfigError(f"{where}: cannot be created: {ancestor} is not writable")
     return p
+
+
+def _can_write_in(directory: Path) -> bool:
+    """A file can be created (and is removed again) in ``directory``."""
+    try:
+        fd, probe = tempfile.mkstemp(dir=directory, prefix=".heartpatch-write-test-")
+    except OSError:
+        return False
+    os.close(fd)
+    os.unlink(probe)
+    return True

@@ -1,0 +1,77 @@
+"""Every command's output path is checked before any compute (issue 19): an existing file, a path below a file
+or a read-only directory is refused at once with one ``error:`` line and exit code 2, and nothing is computed.
+
+(Tests run as root here, and root passes every permission check, so "unwritable" is made real with a path whose
+parent is a regular file and with ``/proc``, a read-only file system even for root.)
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import pytest
+
+from _cases import TINY, cli, write
+from heartpatch.errors import ConfigError
+from heartpatch.outdir import check_output_dir
+
+
+def commands(tmp_path: Path) -> dict[str, list[str]]:
+    """Every command that writes results, with ``{out}`` where its output path goes."""
+    case = write(tmp_path / "tiny.toml", TINY)
+    study = write(tmp_path / "study.toml", '[study]\nname = "s"\n[base.geometry]\nresolution = "coarse"\n'
+                                           '[variants.healthy]\ngroup = "baseline"\n')  # fmt: skip
+    return {
+        "mesh": ["mesh", "--out", "{out}", "--resolution", "coarse"],
+        "inflate": ["inflate", str(case), "--out", "{out}"],
+        "run": ["run", str(case), "--out", "{out}"],
+        "show": ["show", str(case), "--out", "{out}"],
+        "circulation": ["circulation", "--out", "{out}"],
+        "calibrate passive": ["calibrate", "passive", str(case), "--out", "{out}"],
+        "calibrate activation": ["calibrate", "activation", str(case), "--out", "{out}"],
+        "study": ["study", str(study), "--out", "{out}"],
+        "report": ["report", "{out}"],
+    }
+
+
+BAD = {
+    "an existing file": (lambda f: f, "exists and is not a directory"),
+    "a path below a file": (lambda f: f / "results", "cannot be created: {file} is not a directory"),
+    "a read-only file system": (lambda f: Path("/proc/heartpatch-results"), "cannot be created: /proc is not writable"),
+}
+
+
+@pytest.mark.parametrize("bad", list(BAD))
+@pytest.mark.parametrize("command", list(commands(Path("/tmp"))))
+def test_a_bad_output_path_is_refused_before_any_compute(tmp_path, command, bad):
+    file = tmp_path / "results.txt"
+    file.write_text("not a directory\n")
+    make, message = BAD[bad]
+    out = make(file)
+    args = [a.replace("{out}", str(out)) for a in commands(tmp_path)[command]]
+    t0 = time.perf_counter()
+    res = cli(*args, timeout=60)
+    seconds = time.perf_counter() - t0
+    assert res.returncode == 2, res.stderr
+    lines = [line for line in res.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error: "), res.stderr
+    assert message.format(file=file) in lines[0] and str(out) in lines[0]
+    # nothing was computed (a mesh alone takes several seconds; importing the program ~0.5 s) or written
+    assert seconds < 10.0, f"{command} took {seconds:.1f} s to refuse {out}"
+    assert file.read_text() == "not a directory\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["results.txt", "tiny.toml", "study.toml"])
+
+
+def test_check_output_dir_accepts_what_can_be_written_and_creates_nothing(tmp_path):
+    assert check_output_dir(tmp_path) == tmp_path
+    deep = tmp_path / "a" / "b" / "c"
+    assert check_output_dir(deep) == deep and not (tmp_path / "a").exists()
+    assert list(tmp_path.iterdir()) == []  # the write probe is removed again
+    (tmp_path / "f").write_text("")
+    with pytest.raises(ConfigError, match=r"--out .*/f: exists and is not a directory"):
+        check_output_dir(tmp_path / "f")
+    with pytest.raises(ConfigError, match=r"DIR .*/f/x/y: cannot be created: .*/f is not a directory"):
+        check_output_dir(tmp_path / "f" / "x" / "y", "DIR")
+    with pytest.raises(ConfigError, match="/proc: directory is not writable"):
+        check_output_dir("/proc")
