@@ -24,7 +24,7 @@ def commands(tmp_path: Path) -> dict[str, list[str]]:
                                            '[variants.healthy]\ngroup = "baseline"\n')  # fmt: skip
     return {
         "mesh": ["mesh", "--out", "{out}", "--resolution", "coarse"],
-        "inflate": ["inflate", str(case), "--out", "{out}"],
+        "inflate": ["inflate", str(case), "--lv-pressure", "8", "--out", "{out}"],
         "run": ["run", str(case), "--out", "{out}"],
         "show": ["show", str(case), "--out", "{out}"],
         "circulation": ["circulation", "--out", "{out}"],
@@ -57,8 +57,9 @@ def test_a_bad_output_path_is_refused_before_any_compute(tmp_path, command, bad)
     lines = [line for line in res.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and lines[0].startswith("error: "), res.stderr
     assert message.format(file=file) in lines[0] and str(out) in lines[0]
-    # nothing was computed (a mesh alone takes several seconds; importing the program ~0.5 s) or written
-    assert seconds < 10.0, f"{command} took {seconds:.1f} s to refuse {out}"
+    # the (valid) inputs are read first, then the output is refused: nothing was computed (a mesh alone takes
+    # several seconds; starting the program ~0.5 s) or written
+    assert seconds < 15.0, f"{command} took {seconds:.1f} s to refuse {out}"
     assert file.read_text() == "not a directory\n"
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["results.txt", "tiny.toml", "study.toml"])
 

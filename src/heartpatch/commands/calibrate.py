@@ -62,13 +62,12 @@ def register(app: typer.Typer) -> None:
         table to merge into a case),
         passive.json (targets, residuals, provenance), klotz_fit.csv and klotz_fit.png.
         """
-        from heartpatch.outdir import check_output_dir
-
-        check_output_dir(out)
         from heartpatch.calibration import EDPoint, PassiveFitOptions, PassiveTargets, run_passive_calibration
+        from heartpatch.outdir import check_output_dir
 
         cfg = _case(case, resolution, degree)
         targets = PassiveTargets.klotz(EDPoint(lv_edv, lv_edp), EDPoint(rv_edv, rv_edp))
+        check_output_dir(out)
         options = PassiveFitOptions(max_evaluations=max_evaluations, xtol=xtol)
         cmd = _command("passive", case, {"--lv-edv": lv_edv, "--lv-edp": lv_edp, "--rv-edv": rv_edv,
                                          "--rv-edp": rv_edp, "--resolution": resolution, "--degree": degree,
@@ -103,12 +102,11 @@ def register(app: typer.Typer) -> None:
         activation.png, targets.csv, inverse.csv and, for the default 0D targets, initial_state.npz (restart
         checkpoint on the calibrated cycle) and healthy.toml (a case using all of it).
         """
+        from heartpatch.calibration import run_activation_calibration
         from heartpatch.outdir import check_output_dir
 
-        check_output_dir(out)
-        from heartpatch.calibration import run_activation_calibration
-
         cfg = _case(case, resolution, degree, material)
+        check_output_dir(out)
         cmd = _command("activation", case, {"--material": material, "--targets": targets, "--dt": dt,
                                             "--resolution": resolution, "--degree": degree, "--out": out,
                                             "--check": check})  # fmt: skip

@@ -29,7 +29,6 @@ def register(app: typer.Typer) -> None:
         from heartpatch.config import CaseConfig, load_case, with_overrides
         from heartpatch.outdir import check_output_dir
 
-        check_output_dir(out)
         cfg = load_case(case) if case is not None else CaseConfig()
         cfg = with_overrides(
             cfg,
@@ -48,5 +47,6 @@ def register(app: typer.Typer) -> None:
         from heartpatch.validation import validate_case
 
         validate_case(cfg, "inflate")  # every input (one kind of target, the tags it needs), before any mesh
+        check_output_dir(out)  # then the output
 
         run_inflation(cfg, out)

@@ -86,14 +86,13 @@ def register(app: typer.Typer) -> None:
             raise ConfigError("--out DIR is required (where the geometry is written)")
         from heartpatch.outdir import check_output_dir
 
-        check_output_dir(out)
-
         base = None
         if preset is not None:
             if kind is not Kind.lv or preset != "land2015":
                 raise ConfigError(f"--preset {preset!r} is not known for --kind {kind.value}; allowed: land2015 (lv)")
             base = geo.LVParameters.land2015()
         params = cls.from_overrides(_parse_parameter_options(list(ctx.args)), base=base)
+        check_output_dir(out)  # the inputs, then the output, before any meshing
 
         build = geo.biv_ellipsoid if kind is Kind.biv else geo.lv_ellipsoid
         with console.status(f"meshing the {kind.value} geometry ({resolution.value})"):

@@ -21,10 +21,8 @@ def register(app: typer.Typer) -> None:
         Writes metrics.json (EDV, ESV, SV, EF, stroke work, peak pressure per ventricle), traces.csv,
         pv_loops.png, 3D fields for ParaView (fields/*.bp) and checkpoint.npz for restarts.
         """
-        from heartpatch.outdir import check_output_dir
-
-        check_output_dir(out)
         from heartpatch.config import load_case, with_overrides
+        from heartpatch.outdir import check_output_dir
         from heartpatch.run import run_case
 
         cfg = load_case(case)
@@ -40,4 +38,5 @@ def register(app: typer.Typer) -> None:
         from heartpatch.validation import validate_case
 
         validate_case(cfg, "run", restart=restart)  # every input, before any mesh is built
+        check_output_dir(out)  # then the output
         run_case(cfg, out, restart=restart)

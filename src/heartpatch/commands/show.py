@@ -20,17 +20,16 @@ def register(app: typer.Typer) -> None:
         """
         from rich.console import Console
 
-        from heartpatch.outdir import check_output_dir
-
-        check_output_dir(out)
         from heartpatch.config import CaseConfig, load_case, with_overrides
         from heartpatch.heart import build_anatomy
+        from heartpatch.outdir import check_output_dir
         from heartpatch.render import render_tissue
         from heartpatch.tissue import build_tissue
 
         cfg = load_case(case) if case is not None else CaseConfig()
         # nodal fibers for the glyphs
         cfg = with_overrides(cfg, {"geometry.resolution": resolution, "fibers.space": "P1"}, "show options")
+        check_output_dir(out)
         console = Console(stderr=True)
         with console.status("building the anatomy"):
             geo, ms, tissue = build_anatomy(cfg)

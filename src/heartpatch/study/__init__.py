@@ -64,6 +64,6 @@ __all__ = [
     "Study", "StudyFailedError", "StudyFile", "StudyMeta", "Variant", "VariantSpec", "VariantState", "VariantTraits",
     "builtin_studies", "deep_merge", "execute_job", "expand_grid", "failure_record", "finished_record", "load_study",
     "make_job", "mesh_key", "nested", "parse_study", "plan_study", "progress_table", "read_base_case",
-    "read_run_json", "read_study_json", "resume_command", "run_study", "study_path", "validate_variants", "variant_dir", "variant_hash",
-    "variant_run", "work_dir", "worker_command", "worker_main", "write_study_json",
+    "read_run_json", "read_study_json", "resume_command", "run_study", "study_path", "validate_variants", "variant_dir",
+    "variant_hash", "variant_run", "work_dir", "worker_command", "worker_main", "write_study_json",
 ]  # fmt: skip

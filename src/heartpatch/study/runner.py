@@ -205,8 +205,8 @@ class VariantState:
     started: float | None = None
 
 
-_STYLE = {"queued": "dim", "waiting": "magenta", "running": "bold blue", "done": "green", "cached": "cyan", "failed": "bold red",
-          "interrupted": "yellow"}  # fmt: skip
+_STYLE = {"queued": "dim", "waiting": "magenta", "running": "bold blue", "done": "green", "cached": "cyan",
+          "failed": "bold red", "interrupted": "yellow"}  # fmt: skip
 
 
 def progress_table(states: dict[str, VariantState], title: str = ""):
