@@ -37,11 +37,12 @@ def register(app: typer.Typer) -> None:
         from rich.console import Console
 
         from heartpatch.outdir import check_output_dir
+
+        check_output_dir(out)  # first: loading the study modules and checking every variant take seconds
         from heartpatch.report import rebuild_and_summarise
         from heartpatch.study import StudyFailedError, load_study, run_study, validate_variants
 
         console = Console(stderr=True)
-        check_output_dir(out)  # first: checking every variant's case takes a few seconds itself
         names = [n.strip() for item in (only or []) for n in item.split(",") if n.strip()]
         # the command that resumes this one (printed on Ctrl-C / SIGTERM)
         again = ["heartpatch", "study", name_or_toml, "--out", str(out)] + (["--preset", preset] if preset else [])
