@@ -356,7 +356,8 @@ def run_study(study: Study, out: str | Path, jobs: int = 2, ranks_per_job: int =
                 for name, fut in list(pending.items()):
                     st = states[name]
                     if not fut.done():
-                        if st.state != "waiting":
+                        # (locally: once its worker started; a status.json of an earlier attempt is stale)
+                        if st.state == "running" or (pool is None and st.state == "queued"):
                             _refresh_running(st, work_dir(out, study.variants[name]))
                         continue
                     del pending[name]
