@@ -7,7 +7,8 @@ parent is a regular file and with ``/proc``, a read-only file system even for ro
 
 from __future__ import annotations
 
-import time
+import os
+import resource
 from pathlib import Path
 
 import pytest
@@ -35,6 +36,11 @@ def commands(tmp_path: Path) -> dict[str, list[str]]:
     }
 
 
+def _children_cpu() -> float:
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
 BAD = {
     "an existing file": (lambda f: f, "exists and is not a directory"),
     "a path below a file": (lambda f: f / "results", "cannot be created: {file} is not a directory"),
@@ -50,16 +56,19 @@ def test_a_bad_output_path_is_refused_before_any_compute(tmp_path, command, bad)
     make, message = BAD[bad]
     out = make(file)
     args = [a.replace("{out}", str(out)) for a in commands(tmp_path)[command]]
-    t0 = time.perf_counter()
-    res = cli(*args, timeout=60)
-    seconds = time.perf_counter() - t0
+    cache = tmp_path.parent / f"{tmp_path.name}-cache"  # a fresh mesh cache: a mesh built would land here
+    cpu0 = _children_cpu()
+    res = cli(*args, env={**os.environ, "HEARTPATCH_CACHE": str(cache)}, timeout=300)
+    seconds = _children_cpu() - cpu0
     assert res.returncode == 2, res.stderr
     lines = [line for line in res.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and lines[0].startswith("error: "), res.stderr
     assert message.format(file=file) in lines[0] and str(out) in lines[0]
-    # the (valid) inputs are read first, then the output is refused: nothing was computed (a mesh alone takes
-    # several seconds; starting the program ~0.5 s) or written
-    assert seconds < 15.0, f"{command} took {seconds:.1f} s to refuse {out}"
+    # the (valid) inputs are read first, then the output is refused: nothing was computed or written. CPU time,
+    # not wall time (the machine is shared): a refusal takes <= 2.4 s (the program's imports), the 0D circulation
+    # run 9.5 s; every 3D command needs a mesh first, which would land in the fresh cache (coarse BiV: 4.1 s)
+    assert seconds < 4.0, f"{command} used {seconds:.1f} s of CPU to refuse {out}"
+    assert not cache.exists() or not any(cache.rglob("*")), list(cache.rglob("*"))
     assert file.read_text() == "not a directory\n"
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["results.txt", "tiny.toml", "study.toml"])
 
