@@ -29,6 +29,7 @@ LAYERS: dict[str, int] = {
     "meshkit": 1,
     "fields": 1,
     "output": 1,
+    "outdir": 1,
     "checkpoint": 1,
     "activation": 1,
     "circulation": 1,

@@ -27,6 +27,7 @@ def register(app: typer.Typer) -> None:
         pv.csv, pv.png, summary.json and displacement/lambda_f fields for ParaView (.bp, ADIOS2 VTX reader).
         """
         from heartpatch.config import CaseConfig, load_case, with_overrides
+        from heartpatch.outdir import check_output_dir
 
         cfg = load_case(case) if case is not None else CaseConfig()
         cfg = with_overrides(
@@ -46,5 +47,6 @@ def register(app: typer.Typer) -> None:
         from heartpatch.validation import validate_case
 
         validate_case(cfg, "inflate")  # every input (one kind of target, the tags it needs), before any mesh
+        check_output_dir(out)  # then the output
 
         run_inflation(cfg, out)

@@ -90,6 +90,7 @@ def register(app: typer.Typer) -> None:
             return
         if out is None:
             raise ConfigError("--out DIR is required (where the geometry is written)")
+        from heartpatch.outdir import check_output_dir
 
         base = None
         if preset is not None:
@@ -97,6 +98,7 @@ def register(app: typer.Typer) -> None:
                 raise ConfigError(f"--preset {preset!r} is not known for --kind {kind.value}; allowed: land2015 (lv)")
             base = geo.LVParameters.land2015()
         params = cls.from_overrides(_parse_parameter_options(list(ctx.args)), base=base)
+        check_output_dir(out)  # the inputs, then the output, before any meshing
 
         centre = None
         if refine_centre is not None:

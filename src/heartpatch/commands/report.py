@@ -24,6 +24,9 @@ def register(app: typer.Typer) -> None:
         """
         from rich.console import Console
 
+        from heartpatch.outdir import check_output_dir
+
+        check_output_dir(out, "DIR")
         from heartpatch.report import rebuild_and_summarise
 
         if mesh_uncertainty is not None and not mesh_uncertainty.is_file():

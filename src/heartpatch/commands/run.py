@@ -22,6 +22,7 @@ def register(app: typer.Typer) -> None:
         pv_loops.png, 3D fields for ParaView (fields/*.bp) and checkpoint.npz for restarts.
         """
         from heartpatch.config import load_case, with_overrides
+        from heartpatch.outdir import check_output_dir
         from heartpatch.run import run_case
 
         cfg = load_case(case)
@@ -37,4 +38,5 @@ def register(app: typer.Typer) -> None:
         from heartpatch.validation import validate_case
 
         validate_case(cfg, "run", restart=restart)  # every input, before any mesh is built
+        check_output_dir(out)  # then the output
         run_case(cfg, out, restart=restart)
