@@ -39,8 +39,21 @@ def test_command_table_is_what_the_program_offers():
 
 def test_inflate_writes_pv_curve_fields_and_provenance(tmp_path):
     out = tmp_path / "inf"
-    result = invoke("inflate", "--lv-pressure", "4", "--rv-pressure", "2", "--steps", "2", "--resolution", "coarse",
-                    "--degree", "1", "--out", str(out))  # fmt: skip
+    result = invoke(
+        "inflate",
+        "--lv-pressure",
+        "4",
+        "--rv-pressure",
+        "2",
+        "--steps",
+        "2",
+        "--resolution",
+        "coarse",
+        "--degree",
+        "1",
+        "--out",
+        str(out),
+    )
     assert result.exit_code == 0, result.output
     rows = list(csv.DictReader(open(out / "pv.csv")))
     assert len(rows) >= 3
@@ -106,7 +119,9 @@ def test_snapshot_vtu_holds_the_fields_at_the_vertices(tmp_path):
 
 def test_show_renders_a_patched_heart(tmp_path):
     case = tmp_path / "case.toml"
-    case.write_text('[geometry]\nresolution = "coarse"\n[infarct]\n[patch]\nkind = "transmural"\nfibers = "longitudinal"\n')
+    case.write_text(
+        '[geometry]\nresolution = "coarse"\n[infarct]\n[patch]\nkind = "transmural"\nfibers = "longitudinal"\n'
+    )
     out = tmp_path / "show"
     result = invoke("show", str(case), "--out", str(out))
     assert result.exit_code == 0, result.output

@@ -21,8 +21,10 @@ from heartpatch.outdir import check_output_dir
 def commands(tmp_path: Path) -> dict[str, list[str]]:
     """Every command that writes results, with ``{out}`` where its output path goes."""
     case = write(tmp_path / "tiny.toml", TINY)
-    study = write(tmp_path / "study.toml", '[study]\nname = "s"\n[base.geometry]\nresolution = "coarse"\n'
-                                           '[variants.healthy]\ngroup = "baseline"\n')  # fmt: skip
+    study = write(
+        tmp_path / "study.toml",
+        '[study]\nname = "s"\n[base.geometry]\nresolution = "coarse"\n[variants.healthy]\ngroup = "baseline"\n',
+    )
     return {
         "mesh": ["mesh", "--out", "{out}", "--resolution", "coarse"],
         "inflate": ["inflate", str(case), "--lv-pressure", "8", "--out", "{out}"],

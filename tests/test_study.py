@@ -106,7 +106,9 @@ def test_grid_expansion_is_the_cartesian_product():
 
 
 def test_grid_in_a_study_file():
-    text = SMALL + """
+    text = (
+        SMALL
+        + """
 [grid]
 prefix = "sweep"
 group = "activation"
@@ -116,11 +118,16 @@ patch = { kind = "transmural" }
 "patch.activation" = [0.2, 0.8]
 "patch.fibers" = ["native", "longitudinal"]
 """
+    )
     s = study_of(text)
     grid = [v for n, v in s.variants.items() if n.startswith("sweep_")]
     assert len(grid) == 4
     assert {(v.traits.activation, v.traits.fibers) for v in grid} == {
-        (0.2, "native"), (0.2, "longitudinal"), (0.8, "native"), (0.8, "longitudinal")}
+        (0.2, "native"),
+        (0.2, "longitudinal"),
+        (0.8, "native"),
+        (0.8, "longitudinal"),
+    }
     assert all(v.reference == "fibrotic" and v.data["infarct"] == {"kappa": 10.7} for v in grid)
     assert len({v.hash for v in s.variants.values()}) == len(s.variants)
 
@@ -136,7 +143,7 @@ patch = { kind = "transmural" }
         (('healthy = "healthy"', 'healthy = "helthy"'), "did you mean 'healthy'"),
         (("[study]", "[study]\ntitel = 'x'"), "did you mean 'title'"),
         (("[variants.healthy]", "[variant.x]\n[variants.healthy]"), "did you mean 'variants'"),
-        (('activation = 0.1,', 'activation = -0.1,'), "patch.activation"),
+        (("activation = 0.1,", "activation = -0.1,"), "patch.activation"),
     ],
 )
 def test_invalid_studies_name_the_field(edit, message):
@@ -166,8 +173,11 @@ def test_a_change_of_one_variant_changes_only_its_hash_and_those_extending_it():
     assert before["healthy"].hash == after["healthy"].hash
     assert before["fibrotic"].hash != after["fibrotic"].hash
     assert before["basic"].hash != after["basic"].hash  # it extends 'fibrotic'
-    renamed = study_of(SMALL.replace("[variants.healthy]", "[variants.baseline_heart]")
-                       .replace('healthy = "healthy"', 'healthy = "baseline_heart"'))  # fmt: skip
+    renamed = study_of(
+        SMALL.replace("[variants.healthy]", "[variants.baseline_heart]").replace(
+            'healthy = "healthy"', 'healthy = "baseline_heart"'
+        )
+    )
     assert renamed.variants["baseline_heart"].hash == before["healthy"].hash  # the name is not physics
 
 
@@ -180,37 +190,116 @@ PAPER = {
     "fibrotic": ("Fibrotic", "baseline", None, ("acute", None, None, None, None), 57.92, 0.6556),
     "basic": ("Basic", "activation", "fibrotic", ("acute", "transmural", 0.1, 1.0, "circumferential"), 58.26, 0.6605),
     "aligned": ("Aligned", "alignment", "fibrotic", ("acute", "transmural", 0.1, 1.0, "native"), 59.55, 0.6950),
-    "longitudinal": ("Longitudinal", "alignment", "fibrotic", ("acute", "transmural", 0.1, 1.0, "longitudinal"),
-                     57.79, 0.6524),
-    "stiffer": ("Stiffer", "stiffness", "fibrotic", ("acute", "transmural", 0.1, 1.5, "circumferential"), 58.16, 0.6581),
+    "longitudinal": (
+        "Longitudinal",
+        "alignment",
+        "fibrotic",
+        ("acute", "transmural", 0.1, 1.0, "longitudinal"),
+        57.79,
+        0.6524,
+    ),
+    "stiffer": (
+        "Stiffer",
+        "stiffness",
+        "fibrotic",
+        ("acute", "transmural", 0.1, 1.5, "circumferential"),
+        58.16,
+        0.6581,
+    ),
     "softer": ("Softer", "stiffness", "fibrotic", ("acute", "transmural", 0.1, 0.5, "circumferential"), 58.39, 0.6636),
-    "active_20": ("Active 20 %", "activation", "fibrotic", ("acute", "transmural", 0.2, 1.0, "circumferential"),
-                  59.01, 0.6786),
-    "active_30": ("Active 30 %", "activation", "fibrotic", ("acute", "transmural", 0.3, 1.0, "circumferential"),
-                  59.76, 0.6971),
-    "active_50": ("Active 50 %", "activation", "fibrotic", ("acute", "transmural", 0.5, 1.0, "circumferential"),
-                  61.11, 0.7316),
-    "active_80": ("Active 80 %", "activation", "fibrotic", ("acute", "transmural", 0.8, 1.0, "circumferential"),
-                  62.65, 0.7725),
+    "active_20": (
+        "Active 20 %",
+        "activation",
+        "fibrotic",
+        ("acute", "transmural", 0.2, 1.0, "circumferential"),
+        59.01,
+        0.6786,
+    ),
+    "active_30": (
+        "Active 30 %",
+        "activation",
+        "fibrotic",
+        ("acute", "transmural", 0.3, 1.0, "circumferential"),
+        59.76,
+        0.6971,
+    ),
+    "active_50": (
+        "Active 50 %",
+        "activation",
+        "fibrotic",
+        ("acute", "transmural", 0.5, 1.0, "circumferential"),
+        61.11,
+        0.7316,
+    ),
+    "active_80": (
+        "Active 80 %",
+        "activation",
+        "fibrotic",
+        ("acute", "transmural", 0.8, 1.0, "circumferential"),
+        62.65,
+        0.7725,
+    ),
     "aligned_50": ("Aligned 50 %", "alignment", "fibrotic", ("acute", "transmural", 0.5, 1.0, "native"), 63.48, 0.7972),
     "aligned_80": ("Aligned 80 %", "alignment", "fibrotic", ("acute", "transmural", 0.8, 1.0, "native"), 65.74, 0.8629),
     "surface": ("Surface", "surface_acute", "fibrotic", ("acute", "surface", 0.1, 1.0, "epicardial"), 56.34, 0.6172),
-    "active_surface": ("Active Surface", "surface_acute", "fibrotic", ("acute", "surface", 1.0, 1.0, "epicardial"),
-                       56.82, 0.6289),
-    "hyperactive_surface": ("Hyperactive Surface", "surface_acute", "fibrotic",
-                            ("acute", "surface", 1.5, 1.0, "epicardial"), 57.12, 0.6364),
-    "soft_surface": ("Soft Surface", "surface_acute", "fibrotic", ("acute", "surface", 0.1, 0.5, "epicardial"),
-                     56.80, 0.6443),
+    "active_surface": (
+        "Active Surface",
+        "surface_acute",
+        "fibrotic",
+        ("acute", "surface", 1.0, 1.0, "epicardial"),
+        56.82,
+        0.6289,
+    ),
+    "hyperactive_surface": (
+        "Hyperactive Surface",
+        "surface_acute",
+        "fibrotic",
+        ("acute", "surface", 1.5, 1.0, "epicardial"),
+        57.12,
+        0.6364,
+    ),
+    "soft_surface": (
+        "Soft Surface",
+        "surface_acute",
+        "fibrotic",
+        ("acute", "surface", 0.1, 0.5, "epicardial"),
+        56.80,
+        0.6443,
+    ),
     "thinned_fibrotic": ("Thinned Fibrotic", "baseline", None, ("thinned", None, None, None, None), 57.43, 0.6421),
-    "thin_surface": ("Thin Surface", "surface_thinned", "thinned_fibrotic",
-                     ("thinned", "surface", 0.1, 1.0, "epicardial"), 57.53, 0.6447),
-    "active_thin_surface": ("Active Thin Surface", "surface_thinned", "thinned_fibrotic",
-                            ("thinned", "surface", 1.0, 1.0, "epicardial"), 57.96, 0.6552),
-    "hyperactive_thin_surface": ("Hyperactive Thin Surface", "surface_thinned", "thinned_fibrotic",
-                                 ("thinned", "surface", 1.5, 1.0, "epicardial"), 58.40, 0.6660),
-    "thin_soft_surface": ("Thin Soft Surface", "surface_thinned", "thinned_fibrotic",
-                          ("thinned", "surface", 0.1, 0.5, "epicardial"), 57.51, 0.6443),
-}  # fmt: skip
+    "thin_surface": (
+        "Thin Surface",
+        "surface_thinned",
+        "thinned_fibrotic",
+        ("thinned", "surface", 0.1, 1.0, "epicardial"),
+        57.53,
+        0.6447,
+    ),
+    "active_thin_surface": (
+        "Active Thin Surface",
+        "surface_thinned",
+        "thinned_fibrotic",
+        ("thinned", "surface", 1.0, 1.0, "epicardial"),
+        57.96,
+        0.6552,
+    ),
+    "hyperactive_thin_surface": (
+        "Hyperactive Thin Surface",
+        "surface_thinned",
+        "thinned_fibrotic",
+        ("thinned", "surface", 1.5, 1.0, "epicardial"),
+        58.40,
+        0.6660,
+    ),
+    "thin_soft_surface": (
+        "Thin Soft Surface",
+        "surface_thinned",
+        "thinned_fibrotic",
+        ("thinned", "surface", 0.1, 0.5, "epicardial"),
+        57.51,
+        0.6443,
+    ),
+}
 
 
 def test_paper_study_has_the_22_variants_of_spec_10():
@@ -230,7 +319,13 @@ def test_paper_study_has_the_22_variants_of_spec_10():
             assert (case.patch.thickness, case.patch.radius) == (2.0, 30.0)  # SPEC 5 lens
     # the groups of the paper's figures
     assert {g for v in s.variants.values() for g in v.groups} == {
-        "baseline", "activation", "alignment", "stiffness", "surface_acute", "surface_thinned"}
+        "baseline",
+        "activation",
+        "alignment",
+        "stiffness",
+        "surface_acute",
+        "surface_thinned",
+    }
     assert set(s.fiber_stretch) == {"healthy", "fibrotic", "active_50", "surface", "longitudinal"}
     assert s.fiber_stretch_time == 0.2
     assert len({v.hash for v in s.variants.values()}) == 22
@@ -255,8 +350,19 @@ def test_paper_presets():
         assert 0.2 in v.config["heartbeat"]["output_times"]  # the fiber-stretch picture
         assert v.start_from is None  # a fixed budget of cycles: all from rest, like with like
     assert {n for n, v in default.variants.items() if v.start_from == "healthy"} == {
-        "fibrotic", "basic", "aligned", "longitudinal", "stiffer", "softer", "active_20", "active_30", "active_50",
-        "active_80", "aligned_50", "aligned_80"}  # the variants on the healthy heart's mesh
+        "fibrotic",
+        "basic",
+        "aligned",
+        "longitudinal",
+        "stiffer",
+        "softer",
+        "active_20",
+        "active_30",
+        "active_50",
+        "active_80",
+        "aligned_50",
+        "aligned_80",
+    }  # the variants on the healthy heart's mesh
 
 
 # ==============================================================================================================
@@ -362,7 +468,9 @@ def test_rerun_is_cached_and_a_changed_variant_alone_recomputes(tiny):
     assert finished_record(out, "fibrotic")["hash"] == changed.variants["fibrotic"].hash
     # a softer infarct core (kappa 5 instead of 10.7) impedes filling less: the stroke volume changes
     assert _lv(out, "fibrotic")["sv_ml"] != pytest.approx(sv_before, rel=1e-6)
-    assert not list((out / VARIANTS_DIR).glob("fibrotic.old-*")) and not list((out / VARIANTS_DIR).glob("fibrotic.tmp-*"))
+    assert not list((out / VARIANTS_DIR).glob("fibrotic.old-*")) and not list(
+        (out / VARIANTS_DIR).glob("fibrotic.tmp-*")
+    )
 
 
 @pytest.mark.slow
@@ -392,8 +500,7 @@ def test_dask_local_cluster(tiny, tmp_path):
     distributed = pytest.importorskip("distributed")
     out_local, study, _ = tiny
     out = tmp_path / "dask"
-    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                                  dashboard_address=None) as cluster:  # fmt: skip
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
         states = run_study(study, out, scheduler=cluster.scheduler_address, only=["healthy", "broken"])
     assert states["healthy"].state == "done" and states["broken"].state == "failed"
     assert json.loads((out / "run.json").read_text())["scheduler"] == cluster.scheduler_address
@@ -433,8 +540,10 @@ def test_start_from_is_checked_and_hashes_the_start():
     assert changed.variants["basic"].hash != basic.hash and changed.variants["basic"].config == basic.config
     with pytest.raises(ConfigError, match="start_from.*did you mean 'healthy'"):
         study_of(text.replace("start_from = 'healthy'", "start_from = 'helthy'"))
-    surface = text.replace('patch = { kind = "transmural", activation = 0.1, fibers = "circumferential" }',
-                           'patch = { kind = "surface", activation = 0.1 }')  # fmt: skip
+    surface = text.replace(
+        'patch = { kind = "transmural", activation = 0.1, fibers = "circumferential" }',
+        'patch = { kind = "surface", activation = 0.1 }',
+    )
     with pytest.raises(ConfigError, match="start_from = 'healthy' needs the same mesh"):
         study_of(surface)
     # a preset with start_from = false: every variant from rest
@@ -446,8 +555,9 @@ def test_start_from_is_checked_and_hashes_the_start():
         study_of(loop)
 
 
-CHAIN = TINY.replace("[variants.fibrotic]\n", "[variants.fibrotic]\nstart_from = \"healthy\"\n").replace(
-    "[variants.broken]", "[variants.after_broken]\ngroup = \"baseline\"\nstart_from = \"broken\"\n[variants.broken]")
+CHAIN = TINY.replace("[variants.fibrotic]\n", '[variants.fibrotic]\nstart_from = "healthy"\n').replace(
+    "[variants.broken]", '[variants.after_broken]\ngroup = "baseline"\nstart_from = "broken"\n[variants.broken]'
+)
 
 
 @pytest.mark.slow
@@ -475,7 +585,9 @@ def test_every_variant_is_validated_before_anything_runs(tmp_path):
     from heartpatch.errors import ConfigError
 
     toml = tmp_path / "bad.toml"
-    toml.write_text(TINY.replace("[variants.fibrotic]\n", "[variants.fibrotic]\ncirculation.parameters = { T = 0.5 }\n"))
+    toml.write_text(
+        TINY.replace("[variants.fibrotic]\n", "[variants.fibrotic]\ncirculation.parameters = { T = 0.5 }\n")
+    )
     out = tmp_path / "out"
     res = CliRunner().invoke(app, ["study", str(toml), "--out", str(out)])
     assert isinstance(res.exception, ConfigError) and res.exception.exit_code == 2

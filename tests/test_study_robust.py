@@ -123,8 +123,12 @@ def _study_file(tmp_path: Path) -> Path:
 def _start(toml: Path, out: Path, log: Path) -> subprocess.Popen:
     """``heartpatch study`` as a shell starts it: its own process group (a SIGKILL to it is a shell's kill)."""
     with open(log, "w") as f:
-        return subprocess.Popen([HEARTPATCH, "study", str(toml), "--out", str(out), "--jobs", "2", "--no-report"],
-                                stdout=f, stderr=subprocess.STDOUT, start_new_session=True)  # fmt: skip
+        return subprocess.Popen(
+            [HEARTPATCH, "study", str(toml), "--out", str(out), "--jobs", "2", "--no-report"],
+            stdout=f,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+        )
 
 
 def workers_of(out: Path) -> list[int]:
@@ -199,8 +203,12 @@ def test_sigkill_of_the_runner_takes_its_workers_and_the_study_resumes_alike(con
     toml, out = _study_file(tmp_path), tmp_path / "res"
     runner = _start(toml, out, tmp_path / "killed.log")
     # mid-variant: both variants have finished their first cycle (checkpoint) and not their second
-    wait_for(lambda: len(work_dirs(out)) == 2 and all(RunDirectory(w).has_checkpoint() for w in work_dirs(out)),
-             400, "the first cycle of both variants", poll=0.1)  # fmt: skip
+    wait_for(
+        lambda: len(work_dirs(out)) == 2 and all(RunDirectory(w).has_checkpoint() for w in work_dirs(out)),
+        400,
+        "the first cycle of both variants",
+        poll=0.1,
+    )
     assert len(workers_of(out)) == 2
     os.killpg(runner.pid, signal.SIGKILL)  # the whole process group, as a shell's kill -9 -PGID
     runner.wait()

@@ -69,9 +69,19 @@ def register(app: typer.Typer) -> None:
         targets = PassiveTargets.klotz(EDPoint(lv_edv, lv_edp), EDPoint(rv_edv, rv_edp))
         check_output_dir(out)
         options = PassiveFitOptions(max_evaluations=max_evaluations, xtol=xtol)
-        cmd = _command("passive", case, {"--lv-edv": lv_edv, "--lv-edp": lv_edp, "--rv-edv": rv_edv,
-                                         "--rv-edp": rv_edp, "--resolution": resolution, "--degree": degree,
-                                         "--out": out})  # fmt: skip
+        cmd = _command(
+            "passive",
+            case,
+            {
+                "--lv-edv": lv_edv,
+                "--lv-edp": lv_edp,
+                "--rv-edv": rv_edv,
+                "--rv-edp": rv_edp,
+                "--resolution": resolution,
+                "--degree": degree,
+                "--out": out,
+            },
+        )
         run_passive_calibration(cfg, targets, out, options, command=cmd)
 
     @calibrate.command("activation")
@@ -81,18 +91,23 @@ def register(app: typer.Typer) -> None:
             None, "--material", help="TOML file with a material table, e.g. material.toml of 'calibrate passive'."
         ),
         targets: Path = typer.Option(
-            None, "--targets",
+            None,
+            "--targets",
             help="Target traces CSV: t, p_LV, V_LV, p_RV, V_RV (s, mmHg, mL). Default: the 0D-only heart at its "
-                 "periodic state, volume-shifted to the 3D heart.",
-        ),  # fmt: skip
-        dt: float = typer.Option(None, "--dt", help="Sample step of the default 0D targets, s (default "
-                                                    "heartbeat.dt_active)."),  # fmt: skip
+            "periodic state, volume-shifted to the 3D heart.",
+        ),
+        dt: float = typer.Option(
+            None, "--dt", help="Sample step of the default 0D targets, s (default heartbeat.dt_active)."
+        ),
         out: Path = typer.Option(Path("calibration_activation"), "--out", help="Output directory."),
         resolution: str = typer.Option(None, "--resolution", help="coarse | default | fine (overrides the case)."),
         degree: int = typer.Option(None, "--degree", help="Displacement degree 1 or 2 (overrides the case)."),
-        check: bool = typer.Option(False, "--check/--no-check",
-                                   help="Run one coupled cycle with the table and record how well it reproduces "
-                                        "the targets (0D targets only)."),  # fmt: skip
+        check: bool = typer.Option(
+            False,
+            "--check/--no-check",
+            help="Run one coupled cycle with the table and record how well it reproduces "
+            "the targets (0D targets only).",
+        ),
     ):
         """Find alpha_LV(t), alpha_RV(t) so that the 3D heart reproduces target pressure and volume traces.
 
@@ -107,9 +122,19 @@ def register(app: typer.Typer) -> None:
 
         cfg = _case(case, resolution, degree, material)
         check_output_dir(out)
-        cmd = _command("activation", case, {"--material": material, "--targets": targets, "--dt": dt,
-                                            "--resolution": resolution, "--degree": degree, "--out": out,
-                                            "--check": check})  # fmt: skip
+        cmd = _command(
+            "activation",
+            case,
+            {
+                "--material": material,
+                "--targets": targets,
+                "--dt": dt,
+                "--resolution": resolution,
+                "--degree": degree,
+                "--out": out,
+                "--check": check,
+            },
+        )
         run_activation_calibration(cfg, out, targets_csv=targets, dt=dt, check=check, command=cmd)
 
     app.add_typer(calibrate, name="calibrate")

@@ -36,8 +36,10 @@ def register(app: typer.Typer) -> None:
         cfg = load_case(case)
         result = validate_case(cfg, purpose.value, restart=restart)
         console = Console()
-        console.print(f"case '{escape(cfg.name)}' ({escape(str(case))}): [green]valid[/] for heartpatch {purpose.value}",
-                      soft_wrap=True)  # fmt: skip
+        console.print(
+            f"case '{escape(cfg.name)}' ({escape(str(case))}): [green]valid[/] for heartpatch {purpose.value}",
+            soft_wrap=True,
+        )
         rows = result.summary()
         width = max(len(section) for section, _ in rows)
         for section, text in rows:  # one line per section, never wrapped (paths and hashes stay greppable)

@@ -54,9 +54,15 @@ def register(app: typer.Typer) -> None:
                 progress.update(task, completed=k, err=f"periodicity error {err:.2e}")
 
             result = integrate(
-                model, model.initial_state(), 0.0, dt, n_cycles=cycles, until_periodic=until_periodic, tol=tol,
+                model,
+                model.initial_state(),
+                0.0,
+                dt,
+                n_cycles=cycles,
+                until_periodic=until_periodic,
+                tol=tol,
                 on_cycle=on_cycle,
-            )  # fmt: skip
+            )
 
         metrics = result.ventricle_metrics()
         _print_table(console, result, metrics)

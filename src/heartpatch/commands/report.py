@@ -12,9 +12,12 @@ def register(app: typer.Typer) -> None:
     def report(
         out: Path = typer.Argument(..., metavar="DIR", help="A results directory of `heartpatch study`."),
         mesh_uncertainty: Path | None = typer.Option(
-            None, "--mesh-uncertainty", metavar="FILE",
+            None,
+            "--mesh-uncertainty",
+            metavar="FILE",
             help="A mesh-uncertainty table (JSON; default DIR/mesh_uncertainty.json if present). Without one the "
-                 "report says 'mesh error not estimated' and the uncertainties are the periodicity part alone."),
+            "report says 'mesh error not estimated' and the uncertainties are the periodicity part alone.",
+        ),
     ):
         """Rebuild DIR/report.html, metrics.csv, findings.json and figures/ from the finished variants.
 

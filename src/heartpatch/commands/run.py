@@ -10,7 +10,9 @@ import typer
 def register(app: typer.Typer) -> None:
     @app.command()
     def run(
-        case: Path = typer.Argument(..., help="Case TOML file (geometry, material, activation, circulation, numerics)."),
+        case: Path = typer.Argument(
+            ..., help="Case TOML file (geometry, material, activation, circulation, numerics)."
+        ),
         out: Path = typer.Option(Path("run_out"), "--out", help="Output directory."),
         restart: Path = typer.Option(None, "--restart", help="Start from a checkpoint.npz of an earlier run."),
         cycles: int = typer.Option(None, "--cycles", help="Override heartbeat.max_cycles."),

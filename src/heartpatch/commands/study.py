@@ -10,18 +10,22 @@ import typer
 def register(app: typer.Typer) -> None:
     @app.command()
     def study(
-        name_or_toml: str = typer.Argument(..., metavar="NAME_OR_TOML",
-                                           help="A built-in study ('paper') or a study TOML file."),
+        name_or_toml: str = typer.Argument(
+            ..., metavar="NAME_OR_TOML", help="A built-in study ('paper') or a study TOML file."
+        ),
         out: Path = typer.Option(..., "--out", help="Results directory (re-running it recomputes only what changed)."),
         preset: str = typer.Option(None, "--preset", help="A preset of the study file, e.g. 'quick' (coarse heart)."),
         jobs: int = typer.Option(2, "--jobs", help="Variants run at a time (independent processes)."),
         ranks_per_job: int = typer.Option(1, "--ranks-per-job", help="MPI ranks of each variant (mpiexec)."),
-        scheduler: str = typer.Option(None, "--scheduler",
-                                      help="Dask scheduler address (tcp://host:8786), or 'slurm' for the study's "
-                                           "[cluster] section (dask-jobqueue)."),
+        scheduler: str = typer.Option(
+            None,
+            "--scheduler",
+            help="Dask scheduler address (tcp://host:8786), or 'slurm' for the study's "
+            "[cluster] section (dask-jobqueue).",
+        ),
         only: list[str] = typer.Option(None, "--only", help="Run only these variants (repeat, or comma-separate)."),
         report: bool = typer.Option(True, "--report/--no-report", help="Build the report when done."),
-    ):  # fmt: skip
+    ):
         """Run every variant of a study as an independent process, then write its report.
 
         Each finished variant lands atomically in OUT/variants/<name>/ and is cached by the hash of its resolved
@@ -52,10 +56,21 @@ def register(app: typer.Typer) -> None:
         s = load_study(name_or_toml, preset=preset)
         # unknown --only names fail here, and every case is checked as `heartpatch run` would, before anything runs
         validate_variants(s.select(names))
-        console.print(f"study [bold]{s.name}[/]" + (f", preset {preset}" if preset else "")
-                      + f": {len(names) or len(s.variants)} of {len(s.variants)} variants -> {out}")  # fmt: skip
-        states = run_study(s, out, jobs=jobs, ranks_per_job=ranks_per_job, scheduler=scheduler, only=names or None,
-                           console=console, command=shlex.join(again))  # fmt: skip
+        console.print(
+            f"study [bold]{s.name}[/]"
+            + (f", preset {preset}" if preset else "")
+            + f": {len(names) or len(s.variants)} of {len(s.variants)} variants -> {out}"
+        )
+        states = run_study(
+            s,
+            out,
+            jobs=jobs,
+            ranks_per_job=ranks_per_job,
+            scheduler=scheduler,
+            only=names or None,
+            console=console,
+            command=shlex.join(again),
+        )
         if report:
             rebuild_and_summarise(out, console)
         failed = [n for n, v in states.items() if v.state == "failed"]

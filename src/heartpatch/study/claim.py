@@ -158,9 +158,13 @@ def try_claim(variants_dir: Path, name: str, what: str = "") -> Claim | dict:
     for _ in range(3):
         token = uuid.uuid4().hex
         record = {
-            "token": token, "host": hostname(), "processes": [this_process()], "lease_seconds": LEASE_SECONDS,
-            "since": time.strftime("%Y-%m-%dT%H:%M:%S"), "what": what or " ".join(sys.argv),
-        }  # fmt: skip
+            "token": token,
+            "host": hostname(),
+            "processes": [this_process()],
+            "lease_seconds": LEASE_SECONDS,
+            "since": time.strftime("%Y-%m-%dT%H:%M:%S"),
+            "what": what or " ".join(sys.argv),
+        }
         try:
             fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
         except FileExistsError:

@@ -46,8 +46,17 @@ from heartpatch.study.store import (
 )
 from heartpatch.study.worker import worker_main
 
-__all__ = ["StudyFailedError", "VariantState", "execute_job", "make_job", "progress_table", "resume_command",
-           "run_study", "worker_command", "worker_main"]  # fmt: skip
+__all__ = [
+    "StudyFailedError",
+    "VariantState",
+    "execute_job",
+    "make_job",
+    "progress_table",
+    "resume_command",
+    "run_study",
+    "worker_command",
+    "worker_main",
+]
 
 
 class StudyFailedError(HeartpatchError):
@@ -71,7 +80,8 @@ def make_job(variant: Variant, out: str | Path, ranks: int = 1) -> dict:
         "variants_dir": str(variants_path(out).resolve()),
         "ranks": int(ranks),
         "start_from": variant.start_from,
-        "restart": None if variant.start_from is None
+        "restart": None
+        if variant.start_from is None
         else str(variant_run(out, variant.start_from).checkpoint.resolve()),
         "queued_at": time.time(),
     }
@@ -132,12 +142,20 @@ def _already_done(vdir: Path, job: dict) -> dict | None:
     out, name = vdir.parent, job["name"]
     rec = finished_record(out, name)
     if rec is not None and rec.get("hash") == job["hash"]:
-        return {"name": name, "state": "cached", "seconds": rec.get("wall_seconds"),
-                "message": f"computed by another runner (host {rec.get('host')})"}  # fmt: skip
+        return {
+            "name": name,
+            "state": "cached",
+            "seconds": rec.get("wall_seconds"),
+            "message": f"computed by another runner (host {rec.get('host')})",
+        }
     fail = failure_record(out, name)
     if fail is not None and fail.get("hash") == job["hash"] and fail.get("finished_at", 0) >= job.get("queued_at", 0):
-        return {"name": name, "state": "failed", "seconds": fail.get("wall_seconds"),
-                "message": f"{fail.get('message')} (failed in another runner)"}  # fmt: skip
+        return {
+            "name": name,
+            "state": "failed",
+            "seconds": fail.get("wall_seconds"),
+            "message": f"{fail.get('message')} (failed in another runner)",
+        }
     return None
 
 
@@ -152,8 +170,14 @@ def _compute(job: dict, vdir: Path, claim: Claim, stop, on_start, t0: float) -> 
     with open(log_path(tmp), "a") as log:
         log.write(f"\n=== {time.strftime('%Y-%m-%d %H:%M:%S')} {' '.join(worker_command(job_file, job['ranks']))}\n")
         log.flush()
-        proc = subprocess.Popen(worker_command(job_file, job["ranks"]), stdout=log, stderr=subprocess.STDOUT,
-                                stdin=subprocess.DEVNULL, env=env, start_new_session=True)  # fmt: skip
+        proc = subprocess.Popen(
+            worker_command(job_file, job["ranks"]),
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            env=env,
+            start_new_session=True,
+        )
         claim.add_process(proc.pid)
         if on_start is not None:
             on_start(name, proc)
@@ -181,10 +205,20 @@ def _compute(job: dict, vdir: Path, claim: Claim, stop, on_start, t0: float) -> 
         publish_variant(vdir, name, tmp, record)
         return {"name": name, "state": "done", "seconds": seconds, "message": ""}
     message = error_message(tmp, rc)
-    record_failure(vdir, name, {
-        "name": name, "hash": job["hash"], "message": message, "returncode": rc, "log": str(log_path(tmp)),
-        "wall_seconds": seconds, "finished": time.strftime("%Y-%m-%dT%H:%M:%S"), "finished_at": time.time(),
-    })  # fmt: skip
+    record_failure(
+        vdir,
+        name,
+        {
+            "name": name,
+            "hash": job["hash"],
+            "message": message,
+            "returncode": rc,
+            "log": str(log_path(tmp)),
+            "wall_seconds": seconds,
+            "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
+            "finished_at": time.time(),
+        },
+    )
     return {"name": name, "state": "failed", "seconds": seconds, "message": message}
 
 
@@ -205,8 +239,15 @@ class VariantState:
     started: float | None = None
 
 
-_STYLE = {"queued": "dim", "waiting": "magenta", "running": "bold blue", "done": "green", "cached": "cyan",
-          "failed": "bold red", "interrupted": "yellow"}  # fmt: skip
+_STYLE = {
+    "queued": "dim",
+    "waiting": "magenta",
+    "running": "bold blue",
+    "done": "green",
+    "cached": "cyan",
+    "failed": "bold red",
+    "interrupted": "yellow",
+}
 
 
 def progress_table(states: dict[str, VariantState], title: str = ""):
@@ -219,8 +260,13 @@ def progress_table(states: dict[str, VariantState], title: str = ""):
     for s in states.values():
         secs = s.seconds if s.seconds is not None else (time.time() - s.started if s.started else None)
         detail = s.message[:90] if s.state == "failed" else s.detail
-        table.add_row(s.label, s.group, f"[{_STYLE.get(s.state, '')}]{s.state}[/]", detail,
-                      "" if secs is None else f"{secs:6.0f} s")  # fmt: skip
+        table.add_row(
+            s.label,
+            s.group,
+            f"[{_STYLE.get(s.state, '')}]{s.state}[/]",
+            detail,
+            "" if secs is None else f"{secs:6.0f} s",
+        )
     return table
 
 
@@ -259,16 +305,31 @@ def _dask_client(scheduler: str, study: Study, ranks: int):
     if ranks > c.cores:
         raise ConfigError(f"--ranks-per-job {ranks} exceeds cluster.cores = {c.cores}")
     # one worker thread per SLURM job: one variant at a time, its MPI ranks on the job's cores
-    cluster = SLURMCluster(cores=1, processes=1, job_cpu=c.cores, memory=c.memory, walltime=c.walltime,
-                           queue=c.queue, account=c.account, job_extra_directives=c.job_extra_directives,
-                           job_script_prologue=c.job_script_prologue)  # fmt: skip
+    cluster = SLURMCluster(
+        cores=1,
+        processes=1,
+        job_cpu=c.cores,
+        memory=c.memory,
+        walltime=c.walltime,
+        queue=c.queue,
+        account=c.account,
+        job_extra_directives=c.job_extra_directives,
+        job_script_prologue=c.job_script_prologue,
+    )
     cluster.scale(jobs=c.jobs)
     return Client(cluster), cluster
 
 
-def run_study(study: Study, out: str | Path, jobs: int = 2, ranks_per_job: int = 1, scheduler: str | None = None,
-              only: list[str] | None = None, console=None, command: str | None = None,
-              ) -> dict[str, VariantState]:  # fmt: skip
+def run_study(
+    study: Study,
+    out: str | Path,
+    jobs: int = 2,
+    ranks_per_job: int = 1,
+    scheduler: str | None = None,
+    only: list[str] | None = None,
+    console=None,
+    command: str | None = None,
+) -> dict[str, VariantState]:
     """Run every variant of ``study`` (or of ``only``) that is not cached in ``out``; returns their final states.
 
     ``jobs`` variants run at a time as child processes (each on ``ranks_per_job`` MPI ranks), or, with
@@ -338,8 +399,9 @@ def run_study(study: Study, out: str | Path, jobs: int = 2, ranks_per_job: int =
         start = finished_record(out, v.start_from) if v.start_from is not None else None
         if v.start_from is not None and (start is None or start.get("hash") != v.start_hash):
             states[v.name].state = "failed"
-            states[v.name].message = (f"its start state, variant '{v.start_from}', is not computed (run it too, or "
-                                      "drop it from --only)")  # fmt: skip
+            states[v.name].message = (
+                f"its start state, variant '{v.start_from}', is not computed (run it too, or drop it from --only)"
+            )
             continue
         submit(v)
     restore = _signals_interrupt()
@@ -368,7 +430,9 @@ def run_study(study: Study, out: str | Path, jobs: int = 2, ranks_per_job: int =
                     st.state, st.seconds, st.message = res["state"], res["seconds"], res["message"]
                     st.detail = "" if st.state != "done" else _done_detail(out, name)
                     colour = _STYLE.get(st.state, "")
-                    live.console.print(f"[{colour}]{st.state}[/] {st.label}" + (f": {st.message}" if st.message else ""))
+                    live.console.print(
+                        f"[{colour}]{st.state}[/] {st.label}" + (f": {st.message}" if st.message else "")
+                    )
                     for w in [w for w in waiting.values() if w.start_from == name]:
                         if st.state == "done":
                             del waiting[w.name]
@@ -387,13 +451,17 @@ def run_study(study: Study, out: str | Path, jobs: int = 2, ranks_per_job: int =
         stop.set()
         with lock:
             n_running = sum(p.poll() is None for p in procs.values())
-        console.print(f"[yellow]interrupted[/]: stopping {n_running} running variant(s) at their next step "
-                      "(Ctrl-C again kills them at once)")  # fmt: skip
+        console.print(
+            f"[yellow]interrupted[/]: stopping {n_running} running variant(s) at their next step "
+            "(Ctrl-C again kills them at once)"
+        )
         _stop_processes(procs, lock)
         for name in [*pending, *waiting]:
             states[name].state = "interrupted"
-        console.print("finished variants are kept and the stopped ones resume from their last finished cycle; "
-                      "resume with:", soft_wrap=True)  # fmt: skip
+        console.print(
+            "finished variants are kept and the stopped ones resume from their last finished cycle; resume with:",
+            soft_wrap=True,
+        )
         console.print(command or resume_command(study, out), soft_wrap=True, markup=False, highlight=False)
         raise
     finally:
@@ -417,7 +485,11 @@ def _done_detail(out: Path, name: str) -> str:
         m = {}
     cycles, periodic = m.get("cycles"), m.get("periodic")
     err = (m.get("periodicity_errors") or [None])[-1]
-    return f"{cycles} cycles" + ("" if err is None else f", periodicity {err:.1e}") + ("" if periodic else " (not periodic)")
+    return (
+        f"{cycles} cycles"
+        + ("" if err is None else f", periodicity {err:.1e}")
+        + ("" if periodic else " (not periodic)")
+    )
 
 
 def resume_command(study: Study, out: str | Path, only: list[str] | None = None) -> str:
@@ -479,11 +551,24 @@ def _stop_processes(procs: dict, lock: threading.Lock, grace: float = 60.0) -> N
             p.wait()
 
 
-def _write_run_json(out: Path, study: Study, states: dict[str, VariantState], seconds: float, jobs: int, ranks: int,
-                    scheduler: str | None) -> None:  # fmt: skip
-    write_run_json(out, {
-        "study": study.name, "preset": study.preset, "jobs": jobs, "ranks_per_job": ranks, "scheduler": scheduler,
-        "wall_seconds": seconds,
-        "variants": {n: {"state": s.state, "seconds": s.seconds, "message": s.message} for n, s in states.items()},
-    })  # fmt: skip
-
+def _write_run_json(
+    out: Path,
+    study: Study,
+    states: dict[str, VariantState],
+    seconds: float,
+    jobs: int,
+    ranks: int,
+    scheduler: str | None,
+) -> None:
+    write_run_json(
+        out,
+        {
+            "study": study.name,
+            "preset": study.preset,
+            "jobs": jobs,
+            "ranks_per_job": ranks,
+            "scheduler": scheduler,
+            "wall_seconds": seconds,
+            "variants": {n: {"state": s.state, "seconds": s.seconds, "message": s.message} for n, s in states.items()},
+        },
+    )

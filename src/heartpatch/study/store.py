@@ -130,9 +130,10 @@ def plan_study(study: Study, out: str | Path) -> dict[str, str]:
         if rec is not None and rec.get("hash") == v.hash:
             plan[v.name] = "cached"
         elif can_continue(work_dir(out, v), max_cycles) or (
-            rec is not None and rec.get("case_hash") == v.case_hash
+            rec is not None
+            and rec.get("case_hash") == v.case_hash
             and can_continue(variant_dir(out, v.name), max_cycles)
-        ):  # fmt: skip
+        ):
             plan[v.name] = "resume"
         else:
             plan[v.name] = "run"

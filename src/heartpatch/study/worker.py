@@ -151,11 +151,14 @@ def worker_main(job_file: str | Path) -> int:
             return 130
         if comm.rank == 0:
             user = isinstance(exc, HeartpatchError)
-            write_error(tmp, {
-                "type": type(exc).__name__,
-                "message": str(exc) if user or str(exc) else repr(exc),
-                "traceback": None if user else traceback.format_exc(),
-            })  # fmt: skip
+            write_error(
+                tmp,
+                {
+                    "type": type(exc).__name__,
+                    "message": str(exc) if user or str(exc) else repr(exc),
+                    "traceback": None if user else traceback.format_exc(),
+                },
+            )
         traceback.print_exc()
         if isinstance(exc, HeartpatchError):
             return exc.exit_code
