@@ -15,7 +15,7 @@ RUFF = shutil.which("ruff", path=str(Path(sys.executable).parent)) or shutil.whi
 def test_the_tree_is_formatted():
     """``ruff format --check`` passes: no file needs reformatting, and no line opts out of it with a skip marker."""
     paths = ["src", "tests", "benchmarks", "scripts"]
-    result = subprocess.run([RUFF, "format", "--check", *paths], cwd=ROOT, capture_output=True, text=True)
+    result = subprocess.run([RUFF, "format", "--check", "--no-cache", *paths], cwd=ROOT, capture_output=True, text=True)
     assert result.returncode == 0, result.stdout + result.stderr
     marked = [
         str(p.relative_to(ROOT)) for d in paths for p in (ROOT / d).rglob("*.py") if "fmt" + ": skip" in p.read_text()

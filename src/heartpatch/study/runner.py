@@ -399,9 +399,8 @@ def run_study(
         start = finished_record(out, v.start_from) if v.start_from is not None else None
         if v.start_from is not None and (start is None or start.get("hash") != v.start_hash):
             states[v.name].state = "failed"
-            states[v.name].message = (
-                f"its start state, variant '{v.start_from}', is not computed (run it too, or drop it from --only)"
-            )
+            why = f"its start state, variant '{v.start_from}', is not computed (run it too, or drop it from --only)"
+            states[v.name].message = why
             continue
         submit(v)
     restore = _signals_interrupt()
