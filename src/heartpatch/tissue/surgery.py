@@ -53,6 +53,7 @@ from heartpatch.tissue.wall import (
     gather_mesh,
     locate_on_lv_wall,
     myocardial_epicardium,
+    patch_layer_frame,
     require_facet_tags,
     wall_distance,
 )
@@ -445,21 +446,9 @@ def surface_patch_microstructure(geometry: Geometry, microstructure: Microstruct
         n = proj.interpolate(epi, vertex_normals(x, epi))
         n /= np.linalg.norm(n, axis=1)[:, None]
 
-        def tangent(v):
-            v = v - np.einsum("ij,ij->i", v, n)[:, None] * n
-            return v / np.linalg.norm(v, axis=1)[:, None]
-
-        e_f = tangent(proj.interpolate(epi, values["e_f"]))
-        e_c = tangent(proj.interpolate(epi, values["e_c"]))
-        e_l = np.cross(n, e_c)
-        layer_values = {
-            "e_f": e_f,
-            "e_s": n,
-            "e_n": np.cross(e_f, n),
-            "e_c": e_c,
-            "e_l": e_l,
-            "e_t": n,
-            "alpha": np.degrees(np.arctan2(np.einsum("ij,ij->i", e_f, e_l), np.einsum("ij,ij->i", e_f, e_c))),
+        layer_values = patch_layer_frame(
+            proj.interpolate(epi, values["e_f"]), proj.interpolate(epi, values["e_c"]), n
+        ) | {
             "transmural": np.ones(len(layer)),
             "apex_base": proj.interpolate(epi, values["apex_base"]),
             "ventricle": proj.interpolate(epi, values["ventricle"]),

@@ -44,7 +44,7 @@ from heartpatch.microstructure import (
     evaluate_fibers,
     function_spaces,
 )
-from heartpatch.tissue.wall import PATCH, gather_mesh, myocardial_epicardium
+from heartpatch.tissue.wall import PATCH, gather_mesh, myocardial_epicardium, patch_layer_frame
 
 _VECTORS = Microstructure.VECTORS
 _CELLWISE = (*_VECTORS, "alpha")
@@ -178,21 +178,8 @@ def surface_patch_fibers(geometry: Geometry, reference: Microstructure, coords: 
         n = proj.interpolate(epi, vertex_normals(x, epi))
         n /= np.linalg.norm(n, axis=1)[:, None]
 
-        def tangent(v):
-            v = v - np.einsum("ij,ij->i", v, n)[:, None] * n
-            return v / np.linalg.norm(v, axis=1)[:, None]
-
-        e_f, e_c = tangent(rule["e_f"]), tangent(rule["e_c"])
-        e_l = np.cross(n, e_c)
-        layer = {
-            "e_f": e_f,
-            "e_s": n,
-            "e_n": np.cross(e_f, n),
-            "e_c": e_c,
-            "e_l": e_l,
-            "e_t": n,
-            "alpha": np.degrees(np.arctan2(np.einsum("ij,ij->i", e_f, e_l), np.einsum("ij,ij->i", e_f, e_c)))[:, None],
-        }
+        frame = patch_layer_frame(rule["e_f"], rule["e_c"], n)
+        layer = frame | {"alpha": frame["alpha"][:, None]}
         rows = V.dofmap.list[layer_cells].ravel()
         for k, v in layer.items():
             values[k][rows] = v.reshape(len(rows), -1)

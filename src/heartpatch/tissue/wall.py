@@ -260,3 +260,22 @@ def check_inside_heart(
             f"{what} = {radius:g} mm reaches the base (valve plane) at {float(np.min(distance[base])):.1f} mm "
             "from the centre; move the centre towards the apex or reduce the radius"
         )
+
+
+def patch_layer_frame(e_f: np.ndarray, e_c: np.ndarray, n: np.ndarray) -> dict[str, np.ndarray]:
+    """The fibre frame of the surface-patch layer from the epicardial frame at the points it is bonded to (SPEC 5).
+
+    ``e_f``, ``e_c``: the heart's fibre and circumferential directions there; ``n``: the unit epicardial normal.
+    The patch fibre is the epicardial fibre in the tangent plane, ``e_f = P e_f / |P e_f|`` with ``P = I - n n``;
+    the sheet is transmural, ``e_s = e_t = n``; ``e_c = P e_c / |P e_c|``, ``e_l = n x e_c``, ``e_n = e_f x n``;
+    ``alpha`` is the helix angle (degrees) of that ``e_f``. Arrays of shape (m, 3); alpha of shape (m,).
+    """
+
+    def tangent(v):
+        v = v - np.einsum("ij,ij->i", v, n)[:, None] * n
+        return v / np.linalg.norm(v, axis=1)[:, None]
+
+    e_f, e_c = tangent(e_f), tangent(e_c)
+    e_l = np.cross(n, e_c)
+    alpha = np.degrees(np.arctan2(np.einsum("ij,ij->i", e_f, e_l), np.einsum("ij,ij->i", e_f, e_c)))
+    return {"e_f": e_f, "e_s": n, "e_n": np.cross(e_f, n), "e_c": e_c, "e_l": e_l, "e_t": n, "alpha": alpha}
