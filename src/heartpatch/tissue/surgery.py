@@ -397,6 +397,17 @@ def patch_volume(geometry: Geometry) -> float:
     return float(np.sum(np.abs(signed_volumes(a.points, a.cells[sel]))))
 
 
+def patch_heart_region(mesh, arrays, src_points, src_cells, src_region, scale: float) -> dolfinx.fem.Function:
+    """The DG0 region of a merged patch mesh: each myocardial cell keeps the region of the source cell with the
+    same centroid (to ``1e-9 * scale``), the layer's cells are LV free wall (SPEC 5)."""
+    centroids = arrays.points[arrays.cells].mean(axis=1)
+    dc, sc = cKDTree(src_points[src_cells].mean(axis=1)).query(centroids)
+    region = np.where(dc < 1e-9 * scale, cell_values(src_region)[sc], float(REGION_LV))
+    f = dolfinx.fem.Function(dolfinx.fem.functionspace(mesh, ("DG", 0)), name="region")
+    set_cell_values(f, region)
+    return f
+
+
 def surface_patch_microstructure(geometry: Geometry, microstructure: Microstructure) -> Microstructure:
     """Fibres for a mesh with a surface patch, from the P1 fibres of the heart it was built on (SPEC 5).
 
@@ -463,11 +474,5 @@ def surface_patch_microstructure(geometry: Geometry, microstructure: Microstruct
         f = dolfinx.fem.Function(V if name in vec_names else S, name=name)
         set_nodal_values(f, values[name])
         fields[name] = f
-    # region (DG0): the source cell with the same centroid; the layer is LV free wall
-    src_region = cell_values(microstructure.region)
-    centroids = x[arrays.cells].mean(axis=1)
-    dc, sc = cKDTree(src_points[src_cells].mean(axis=1)).query(centroids)
-    region = np.where(dc < 1e-9 * scale, src_region[sc], float(REGION_LV))
-    fields["region"] = dolfinx.fem.Function(dolfinx.fem.functionspace(mesh, ("DG", 0)), name="region")
-    set_cell_values(fields["region"], region)
+    fields["region"] = patch_heart_region(mesh, arrays, src_points, src_cells, microstructure.region, scale)
     return Microstructure(**fields, angles=microstructure.angles, space="P1", apex=microstructure.apex)

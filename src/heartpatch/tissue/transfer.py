@@ -34,16 +34,16 @@ from mpi4py import MPI
 from scipy.spatial import cKDTree
 
 from heartpatch.errors import ConfigError, MeshError
-from heartpatch.fields import cell_values, nodal_values, set_cell_values, set_nodal_values
+from heartpatch.fields import nodal_values, set_nodal_values
 from heartpatch.geometry import Geometry
 from heartpatch.meshkit import gather_points_and_cells, project_to_surface, vertex_normals
 from heartpatch.microstructure import (
-    REGION_LV,
     LaplaceCoordinates,
     Microstructure,
     evaluate_fibers,
     function_spaces,
 )
+from heartpatch.tissue.surgery import patch_heart_region
 from heartpatch.tissue.wall import PATCH, gather_mesh, myocardial_epicardium, patch_layer_frame
 
 _VECTORS = Microstructure.VECTORS
@@ -212,10 +212,5 @@ def surface_patch_fibers(geometry: Geometry, reference: Microstructure, coords: 
         f = dolfinx.fem.Function(P1, name=k)
         set_nodal_values(f, out)
         fields[k] = f
-    src_region = cell_values(reference.region)
-    centroids = x[arrays.cells].mean(axis=1)
-    dc, sc = cKDTree(src_points[src_cells].mean(axis=1)).query(centroids)
-    region = np.where(dc < 1e-9 * scale, src_region[sc], float(REGION_LV))
-    fields["region"] = dolfinx.fem.Function(dolfinx.fem.functionspace(mesh, ("DG", 0)), name="region")
-    set_cell_values(fields["region"], region)
+    fields["region"] = patch_heart_region(mesh, arrays, src_points, src_cells, reference.region, scale)
     return Microstructure(**fields, angles=reference.angles, space=space, apex=reference.apex)
