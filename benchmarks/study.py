@@ -55,7 +55,7 @@ def summarise(out: Path) -> dict:
                 seconds_per_cycle=m.get("seconds_per_cycle"),
             )
         rec = record["variants"].get(name, {})
-        row.update({k: rec[k] for k in ("metrics", "fr", "uncertainty") if k in rec})
+        row.update({k: rec[k] for k in ("metrics", "fr", "uncertainty", "paper") if k in rec})
         rows[name] = row
     return {
         "study": run["study"],
@@ -74,6 +74,41 @@ def _pm(x: dict | None, digits: int) -> str:
         return ""
     u = x.get("uncertainty")
     return f"{x['value']:.{digits}f} ± {'?' if u is None else f'{u:.2g}'}"
+
+
+def paper_table(variants: dict) -> list[str]:
+    """Markdown: each variant's LV SV, SW, EF, peak pressure and FR(SV), FR(SW) beside the paper's Table 3 (SPEC 10),
+    and the infarct's cost (fibrotic against healthy) in both."""
+    keys = [("sv_ml", 2), ("sw_j", 4), ("ef", 4), ("p_peak_mmhg", 1)]
+    head = "| variant | " + " | ".join(f"{k} here | {k} paper" for k, _ in keys)
+    head += " | FR SV here | FR SV paper | FR SW here | FR SW paper |"
+    lines = ["Against the paper's Table 3 (LV; the paper's values exact, ours ± numerical uncertainty):", "", head]
+    lines.append("|---" * (1 + 2 * len(keys) + 4) + "|")
+    for name, r in variants.items():
+        lv, fr, paper = r.get("metrics", {}).get("LV", {}), r.get("fr", {}), r.get("paper") or {}
+        if not lv:
+            continue
+        cells = [name]
+        for k, d in keys:
+            cells += [_pm(lv.get(k), d), "" if paper.get(k) is None else f"{paper[k]:.{d}f}"]
+        for k in ("sv_ml", "sw_j"):
+            p = paper.get(f"fr_{k}")
+            cells += [_pm(fr.get(k), 3), "" if p is None else f"{p:.3f}"]
+        lines.append("| " + " | ".join(cells) + " |")
+    h, f = (variants.get(n, {}) for n in ("healthy", "fibrotic"))
+    cost = []
+    for k, _ in keys:
+        xh, xf = (v.get("metrics", {}).get("LV", {}).get(k) for v in (h, f))
+        ph, pf = ((v.get("paper") or {}).get(k) for v in (h, f))
+        if xh and xf and xh.get("value") and xf.get("value") is not None:
+            here = 100.0 * (xf["value"] - xh["value"]) / xh["value"]
+            uh, uf = xh.get("uncertainty"), xf.get("uncertainty")
+            u = "" if uh is None or uf is None else f" ± {100.0 * (uh**2 + uf**2) ** 0.5 / xh['value']:.2g}"
+            there = "" if not ph or pf is None else f", paper {100.0 * (pf - ph) / ph:+.1f} %"
+            cost.append(f"{k} {here:+.1f}{u} %{there}")
+    if cost:
+        lines += ["", "The infarct's cost (fibrotic vs healthy, LV): " + "; ".join(cost) + "."]
+    return lines
 
 
 def main() -> None:
@@ -155,6 +190,7 @@ def main() -> None:
             _pm(fr.get("sw_j"), 3),
         ]
         lines.append("| " + " | ".join(cells) + " |")
+    lines += ["", *paper_table(data["variants"])]
     lines += ["", "| finding | verdict | rests on | paper's table |", "|---|---|---|---|"]
     for i, f in enumerate(data["findings"]):
         p = (data["findings_paper"] or [None] * len(data["findings"]))[i]

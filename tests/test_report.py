@@ -602,6 +602,13 @@ def test_the_benchmark_record_keeps_every_metric(results_dir):
     assert row["fr"]["sv_ml"]["value"] is not None
     assert [f["key"] for f in data["findings"]] == [k for k, *_ in FINDINGS]
     assert data["uncertainty"]["mesh"] == "mesh error not estimated"
+    # the paper's Table 3 beside ours: its values, its FR recomputed from them, and the markdown table with the
+    # infarct's cost in both
+    fib = data["variants"]["fibrotic"]
+    assert fib["paper"]["sv_ml"] == pytest.approx(57.92) and row["paper"]["sv_ml"] is None  # surface: none given
+    lines = mod.paper_table(data["variants"])
+    assert any(line.startswith("| fibrotic |") and "| 57.92 |" in line for line in lines)
+    assert "sv_ml" in lines[-1] and "paper -13.3 %" in lines[-1]  # the infarct's cost: 57.92 vs 66.82 mL
 
 
 def test_fiber_stretch_uses_the_last_cycle_and_notes_a_missing_snapshot(results_dir):

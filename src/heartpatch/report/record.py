@@ -3,7 +3,7 @@
 :func:`study_record` is what ``benchmarks/study.py`` keeps in ``benchmarks/results/study_<preset>.json`` (the
 same numbers as the report's ``metrics.csv``): per variant LV and RV EDV, ESV, SV, EF, SW, peak pressure, the
 periodicity error, the LV fractional recovery of each metric, each ``{"value": x, "uncertainty": u}`` (u None if
-unknown), and the findings' verdicts. :func:`findings_from_record` recomputes the verdicts from a record alone
+unknown), the paper's Table 3 values and their FR beside them (exact), and the findings' verdicts. :func:`findings_from_record` recomputes the verdicts from a record alone
 (with the study file for who is who), so a stored record can be checked without the result directories.
 """
 
@@ -12,7 +12,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from heartpatch.metrics import UNCERTAINTY_METHOD
-from heartpatch.report.findings import METRICS, Finding, check_findings, metrics_rows
+from heartpatch.report.findings import FR_METRICS, METRICS, Finding, check_findings, metrics_rows
 from heartpatch.report.html import study_findings
 from heartpatch.report.results import collect_results
 from heartpatch.report.uncertainty import CHAMBERS, MESH_NOT_ESTIMATED, MESH_UNCERTAINTY_FILE, read_mesh_uncertainty
@@ -33,6 +33,8 @@ def study_record(out: str | Path, mesh_file: str | Path | None = None) -> dict:
             "cycles": row["cycles"],
             "periodicity_error": row["periodicity_error"],
             "uncertainty": row["uncertainty"],
+            # the paper's Table 3 (LV) and its FR, exact; None where the paper has no value
+            "paper": {k: row[f"paper_{k}"] for k in FR_METRICS} | {f"fr_{k}": row[f"paper_fr_{k}"] for k in FR_METRICS},
         }
         if row["state"] == "done":
             rec["metrics"] = {
