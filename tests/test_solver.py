@@ -90,11 +90,24 @@ def test_both_paths_reach_the_same_inflated_state(geometry):
 
 
 def test_acceleration_option_round_trips_and_is_validated():
-    cfg = CaseConfig.model_validate({"numerics": {"acceleration": "anderson"}})
-    assert cfg.numerics.acceleration == "anderson"
+    from heartpatch.run import case_hash
+
+    cfg = CaseConfig.model_validate({"numerics": {"acceleration": "none"}})
+    assert cfg.numerics.acceleration == "none"
     again = CaseConfig.model_validate(cfg.model_dump(mode="json"))
-    assert again.numerics.acceleration == "anderson"
-    assert CaseConfig.model_validate({}).numerics.acceleration == "none"
+    assert again.numerics.acceleration == "none"
+    default = CaseConfig.model_validate({})
+    assert default.numerics.acceleration == "anderson"
+    # the path does not change the converged state: both hash alike (results of either serve the other), and the
+    # old path's hash is the hash of the cases computed before the default changed
+    assert case_hash(default) == case_hash(cfg)
+    assert case_hash(default) != case_hash(CaseConfig.model_validate({"numerics": {"rtol": 1e-8}}))
+    # full Newton takes no acceleration: the default steps aside, an explicit one is refused
+    full = CaseConfig.model_validate({"numerics": {"newton": "full"}})
+    assert full.numerics.acceleration == "none"
+    assert CaseConfig.model_validate(full.model_dump(mode="json")).numerics.acceleration == "none"
+    with pytest.raises(ValueError, match="acceleration"):
+        CaseConfig.model_validate({"numerics": {"newton": "full", "acceleration": "anderson"}})
     with pytest.raises(ValueError):
         CaseConfig.model_validate({"numerics": {"acceleration": "gmres"}})
     with pytest.raises(ValueError, match="acceleration"):

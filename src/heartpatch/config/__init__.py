@@ -7,7 +7,7 @@ closest valid one ("did you mean 'b_ff'?").
 
 ``base``  the machinery: :class:`Section`, :func:`validate`, :func:`closest`, :func:`read_toml`
 ``case``  every section of a case file and :class:`CaseConfig`, :func:`load_case`, :func:`with_overrides`, the
-          keys the hashes leave out at their neutral value (:data:`HASH_NEUTRAL`)
+          keys the hashes leave out at their neutral value (:data:`HASH_NEUTRAL`) or hash as one value (:data:`HASH_AS`)
 
 Units are those of the solver unless a key says otherwise: mm, s, kPa; ``*_mmHg`` and ``*_mL`` keys are
 converted on use. Nothing here imports finite-element code.
@@ -28,6 +28,7 @@ from heartpatch.config.case import (
     CirculationConfig,
     FiberConfig,
     GeometryConfig,
+    HASH_AS,
     HASH_NEUTRAL,
     HeartbeatConfig,
     InfarctConfig,
@@ -56,6 +57,7 @@ __all__ = [
     "CirculationConfig",
     "FiberConfig",
     "GeometryConfig",
+    "HASH_AS",
     "HASH_NEUTRAL",
     "HeartbeatConfig",
     "InfarctConfig",

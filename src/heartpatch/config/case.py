@@ -202,8 +202,10 @@ class NumericsConfig(Section):
     max_iterations: int = Field(30, ge=1)
     reuse_jacobian: bool = True
     linear_solver: Literal["mumps", "superlu_dist"] = "mumps"
-    #: "anderson": Anderson-accelerated modified Newton (GMRES-like, preconditioned by the last LU); "none": plain
-    acceleration: Literal["none", "anderson"] = "none"
+    #: "anderson" (default): Anderson-accelerated modified Newton (GMRES-like, preconditioned by the last LU: the same
+    #: converged state with ~1/3 fewer iterations and back-solves, benchmarks/results/heartbeat_paths.md); "none":
+    #: plain modified Newton (the path before, kept for comparison). Hashed as "none" (:data:`HASH_AS`).
+    acceleration: Literal["none", "anderson"] = "anderson"
     #: "penalty": pure displacement with the law's own volumetric stress (S_p); "mixed": Taylor-Hood P2-P1 u-p with
     #: the hydrostatic pressure the multiplier of the same volumetric law (no volumetric locking; degree 2 only)
     incompressibility: Literal["penalty", "mixed"] = "penalty"
@@ -214,10 +216,12 @@ class NumericsConfig(Section):
     def _mixed_needs_p2(self):
         if self.incompressibility == "mixed" and self.degree != 2:
             raise ValueError("numerics.incompressibility = 'mixed' needs degree = 2 (Taylor-Hood P2-P1)")
-        if self.newton == "full" and self.acceleration != "none":
+        if self.newton == "full" and "acceleration" in self.model_fields_set and self.acceleration != "none":
             raise ValueError(
                 "numerics.newton = 'full' takes a fresh tangent every iteration: set acceleration = 'none'"
             )
+        if self.newton == "full":
+            object.__setattr__(self, "acceleration", "none")  # the default acceleration does not apply to full Newton
         return self
 
 
@@ -542,10 +546,24 @@ HASH_NEUTRAL: dict[tuple[str, ...], object] = {
 }
 
 
+#: Solver choices that do not change the converged state (the same solution within the Newton tolerance): hashed as
+#: the value given here whatever the case says, so the results of either path serve each other and the results
+#: computed before the default changed stay valid. Anderson-accelerated modified Newton reproduces plain modified
+#: Newton's healthy-beat metrics to 9e-10 relative (benchmarks/results/heartbeat_paths.md, issue 13).
+HASH_AS: dict[tuple[str, ...], object] = {("numerics", "acceleration"): "none"}
+
+
 def without_neutral_keys(data: dict) -> dict:
-    """A case as dumped (``model_dump(mode="json")``) without the :data:`HASH_NEUTRAL` keys at their neutral value
-    (a copy; ``data`` is not changed)."""
+    """A case as dumped (``model_dump(mode="json")``) without the :data:`HASH_NEUTRAL` keys at their neutral value,
+    and with the :data:`HASH_AS` keys at their hashed value (a copy; ``data`` is not changed)."""
     data = copy.deepcopy(data)
+    for path, value in HASH_AS.items():
+        *parents, key = path
+        table = data
+        for k in parents:
+            table = table.get(k) if isinstance(table, dict) else None
+        if isinstance(table, dict) and key in table:
+            table[key] = value
     for path, neutral in HASH_NEUTRAL.items():
         *parents, key = path
         table = data
