@@ -1,4 +1,4 @@
-"""Benchmark: the paper's dynamic problem (rho u'', SPEC 3) against the study's quasi-static one (validity issue, item 5).
+"""Benchmark: the paper's dynamic problem (rho u'', SPEC 3) against the study's quasi-static one (issue 14, item 5).
 
 Runs the same variants of the paper study (default: healthy, fibrotic, active_50 and surface) twice through the study
 runner, once with ``heartbeat.mode = "quasistatic"`` and once with ``"dynamic"`` (generalized-alpha, rho = 1.055e-6
@@ -10,7 +10,8 @@ rest without the quasi-static PV prefit.
 
 For every metric (LV and RV EDV, ESV, SV, EF, SW, peak pressure) and every LV fractional recovery it records the
 quasi-static value, the dynamic value, their difference, and the numerical uncertainty of that difference (the
-two uncertainties of :mod:`heartpatch.report.uncertainty` added in quadrature): a difference is *resolved* when it
+two uncertainties of :mod:`heartpatch.report.uncertainty` added, as everywhere in the report: deterministic errors
+of unknown sign): a difference is *resolved* when it
 exceeds that uncertainty. Written to ``benchmarks/results/dynamics_<resolution>.{json,md}``; each mode's study
 directory stays under ``--out`` and a re-run resumes it (the study cache).
 
@@ -21,7 +22,7 @@ directory stays under ``--out`` and a re-run resumes it (the study cache).
 from __future__ import annotations
 
 import argparse
-import math
+import re
 import sys
 import time
 import tomllib
@@ -54,12 +55,12 @@ def mode_study(mode: str, resolution: str, max_cycles: int | None, tol: float | 
 
 
 def difference(qs: dict | None, dyn: dict | None) -> dict:
-    """``dyn - qs`` with the quadrature sum of their uncertainties, and whether it is resolved."""
+    """``dyn - qs`` with the sum of their uncertainties, and whether it is resolved."""
     if not qs or not dyn or qs.get("value") is None or dyn.get("value") is None:
         return {"quasistatic": qs, "dynamic": dyn, "difference": None, "uncertainty": None, "resolved": None}
     d = dyn["value"] - qs["value"]
     us = [x.get("uncertainty") for x in (qs, dyn)]
-    u = None if any(v is None for v in us) else math.hypot(*us)
+    u = None if any(v is None for v in us) else sum(us)  # added: errors of unknown sign (report.uncertainty)
     rel = d / qs["value"] if qs["value"] else None
     return {
         "quasistatic": qs,
@@ -71,11 +72,30 @@ def difference(qs: dict | None, dyn: dict | None) -> dict:
     }
 
 
-def compare(records: dict, variants: list[str]) -> dict:
+CYCLE_LINE = re.compile(r"^cycle (\d+): ([0-9.]+) s, periodicity error ([0-9.eE+-]+)")
+INFO = ("state", "message", "cycle_log", "cycles")
+
+
+def cycle_log(out: Path, name: str) -> list[dict]:
+    """Seconds and periodicity error of each cycle a variant has run, from its run log (finished or not)."""
+    logs = sorted((out / "variants").glob(f"{name}.tmp-*/run.log")) + [out / "variants" / name / "run.log"]
+    for log in logs:
+        if log.is_file():
+            rows = [CYCLE_LINE.match(line) for line in log.read_text(errors="replace").splitlines()]
+            return [{"cycle": int(m[1]), "seconds": float(m[2]), "periodicity_error": float(m[3])} for m in rows if m]
+    return []
+
+
+def compare(records: dict, variants: list[str], outs: dict) -> dict:
     rows = {}
     for name in variants:
         q, y = (records[m]["variants"].get(name, {}) for m in MODES)
-        row = {"cycles": {m: records[m]["variants"].get(name, {}).get("cycles") for m in MODES}}
+        row = {
+            "state": {m: records[m]["variants"].get(name, {}).get("state", "not run") for m in MODES},
+            "message": {m: records[m]["variants"].get(name, {}).get("message") for m in MODES},
+            "cycle_log": {m: cycle_log(outs[m], name) for m in MODES},
+            "cycles": {m: records[m]["variants"].get(name, {}).get("cycles") for m in MODES},
+        }
         for c in CHAMBERS:
             for k in METRICS:
                 row[f"{c} {k}"] = difference(
@@ -100,7 +120,7 @@ def to_markdown(data: dict) -> str:
         f"machine: {data['machine']}; commit {data['commit']}\n",
         *(f"remark: {r}\n" for r in data["remarks"]),
         "Each mode runs the variants to their periodic state through the study runner; `difference` is dynamic minus "
-        "quasi-static, `u` the quadrature sum of the two numerical uncertainties "
+        "quasi-static, `u` the sum of the two numerical uncertainties "
         f"({data['uncertainty_method']}); resolved = |difference| > u.\n",
         "| mode | wall s |",
         "|---|---|",
@@ -109,13 +129,19 @@ def to_markdown(data: dict) -> str:
     ]
     for name, row in data["variants"].items():
         cyc = row["cycles"]
+        lines.append(f"## {name} (cycles: quasi-static {cyc['quasistatic']}, dynamic {cyc['dynamic']})\n")
+        for m in MODES:
+            log = row["cycle_log"][m]
+            state = row["state"][m] + (f": {row['message'][m]}" if row["message"][m] else "")
+            per = ", ".join(f"{c['seconds']:.0f} s / {c['periodicity_error']:.2g}" for c in log)
+            lines.append(f"- {m}: {state}; per cycle (wall / periodicity error): {per or '-'}")
         lines += [
-            f"## {name} (cycles: quasi-static {cyc['quasistatic']}, dynamic {cyc['dynamic']})\n",
+            "",
             "| quantity | quasi-static | dynamic | difference | relative | u | resolved |",
             "|---|---|---|---|---|---|---|",
         ]
         for key, d in row.items():
-            if key == "cycles" or d["quasistatic"] is None:
+            if key in INFO or d["quasistatic"] is None:
                 continue
             diff = "-" if d["difference"] is None else f"{d['difference']:+.4g}"
             rel = "-" if d.get("relative") is None else f"{100 * d['relative']:+.2f} %"
@@ -124,7 +150,7 @@ def to_markdown(data: dict) -> str:
             lines.append(f"| {key} | {_v(d['quasistatic'])} | {_v(d['dynamic'])} | {diff} | {rel} | {u} | {res} |")
         lines.append("")
     resolved = [
-        (n, k) for n, row in data["variants"].items() for k, d in row.items() if k != "cycles" and d["resolved"]
+        (n, k) for n, row in data["variants"].items() for k, d in row.items() if k not in INFO and d["resolved"]
     ]
     lines.append(
         "Resolved differences: "
@@ -143,19 +169,22 @@ def main() -> None:
     ap.add_argument("--periodicity-tol", type=float, help="override the study's periodicity_tol")
     ap.add_argument("--out", type=Path, required=True, help="directory of the two studies (re-running resumes them)")
     ap.add_argument("--remark", action="append", default=[], help="a line on the conditions of the run")
+    ap.add_argument(
+        "--summarise",
+        action="store_true",
+        help="write the record of the studies under --out as they are (finished variants compared, the others "
+        "listed with their state and the cycles they ran), without running anything",
+    )
     args = ap.parse_args()
     commit = _common.commit()
-    records, seconds = {}, {}
+    records, seconds, outs = {}, {}, {m: args.out / m for m in MODES}
     for mode in MODES:
-        study = mode_study(mode, args.resolution, args.max_cycles, args.periodicity_tol)
-        out = args.out / mode
-        t0 = time.perf_counter()
-        states = run_study(study, out, jobs=args.jobs, only=args.variants)
-        seconds[mode] = time.perf_counter() - t0
-        failed = {n: v.message for n, v in states.items() if v.state == "failed"}
-        if failed:
-            raise SystemExit(f"error: {mode}: variants failed: {failed} (logs in {out}/variants/)")
-        records[mode] = study_record(out)
+        if not args.summarise:
+            study = mode_study(mode, args.resolution, args.max_cycles, args.periodicity_tol)
+            t0 = time.perf_counter()
+            run_study(study, outs[mode], jobs=args.jobs, only=args.variants)  # a failed variant is in the record
+            seconds[mode] = time.perf_counter() - t0
+        records[mode] = study_record(outs[mode])
     data = {
         "benchmark": "dynamic vs quasi-static",
         "resolution": args.resolution,
@@ -164,7 +193,7 @@ def main() -> None:
         "remarks": args.remark,
         "seconds": seconds,
         "uncertainty_method": records["quasistatic"]["uncertainty"]["method"],
-        "variants": compare(records, args.variants),
+        "variants": compare(records, args.variants, outs),
     }
     _common.write(f"dynamics_{args.resolution}", data, to_markdown(data))
 
