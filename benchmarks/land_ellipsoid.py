@@ -33,6 +33,8 @@ import heartpatch  # noqa: F401  (MPI before dolfinx)
 from heartpatch.verification import LAND_2015_P3_APEX_Z, solve_land_ellipsoid
 
 ORDER = {"coarse": 0, "default": 1, "fine": 2}
+#: load steps of the penalty runs (twice the mixed runs': its full-Newton basin is smaller, see the record)
+PENALTY_STEPS = {2: 20, 3: 40}
 
 
 def quadratic(residuals: list[float]) -> list[float]:
@@ -44,18 +46,48 @@ def quadratic(residuals: list[float]) -> list[float]:
     return [math.log(b) / math.log(a) for a, b in zip(rel, rel[1:], strict=False) if 0 < a < 1e-1 and b > 1e-12]
 
 
-def to_markdown(runs: list[dict]) -> str:
+def convergence_lines(runs: list[dict], problem: int) -> list[str]:
+    """The apex z of each formulation along the mesh sequence: differences between successive meshes (and their
+    ratio), and for problem 3 the differences to the reference."""
+    out = []
+    for formulation in ("penalty", "mixed"):
+        seq = sorted(
+            (r for r in runs if r["problem"] == problem and r["formulation"] == formulation),
+            key=lambda r: ORDER[r["resolution"]],
+        )
+        if not seq:
+            continue
+        parts = []
+        for point in ("endo", "epi"):
+            z = [r[f"{point}_apex_z"] for r in seq]
+            text = f"{point} " + " -> ".join(f"{v:.4f}" for v in z)
+            diffs = [b - a for a, b in zip(z, z[1:], strict=False)]
+            if diffs:
+                text += " (successive differences " + ", ".join(f"{d:+.4f}" for d in diffs)
+                if len(diffs) == 2 and diffs[0] != 0:
+                    text += f", ratio {diffs[1] / diffs[0]:.2f}"
+                text += ")"
+            if problem == 3:
+                text += "; minus the reference " + ", ".join(f"{v - LAND_2015_P3_APEX_Z[point]:+.4f}" for v in z)
+            parts.append(text)
+        meshes = ", ".join(r["resolution"] for r in seq)
+        out.append(f"- {formulation} ({meshes}): " + "; ".join(parts) + " mm.")
+    return out
+
+
+def to_markdown(runs: list[dict], notes: dict | None = None) -> str:
+    notes = notes or {}
     lines = [
         "# Land et al. 2015 problems 2 and 3 (truncated ellipsoid, base fixed)",
         "",
         "Deformed z [mm] of the endocardial (0, 0, -17) and epicardial (0, 0, -20) apex. P2 displacement, base",
         "fixed, the load (pressure, and T_a for problem 3) ramped together by `inflation.inflate` in equal steps",
-        "(10 for problem 2, 20 for problem 3) with step cutting. Newton: `full` (fresh tangent every iteration) for",
-        "the mixed runs; the penalty runs use the project's `modified` Newton, because full Newton has no basin",
-        "there (from the converged previous step its first iterate raises |R| ~300x and the second explodes,",
-        "measured on the coarse mesh at 1 kPa). `penalty`: pure displacement with",
-        "U(J) = kappa/4 (J^2 - 1 - 2 ln J); `mixed`: Taylor-Hood P2-P1 with the pressure the multiplier of the",
-        "same law ((U'(J) + p)/kappa = 0), so both discretise the same continuous problem; kappa = 1e4 kPa.",
+        "with step cutting. Newton: `full` (fresh tangent every iteration) for every run. `penalty`: pure",
+        "displacement with U(J) = kappa/4 (J^2 - 1 - 2 ln J), full Newton with the energy line search",
+        '(`NewtonOptions.line_search = "energy"`) and twice the load steps of the mixed runs; `mixed`: Taylor-Hood',
+        "P2-P1 with the pressure the multiplier of the same law ((U'(J) + p)/kappa = 0), so both discretise the",
+        "same continuous problem; kappa = 1e4 kPa, residual-norm backtracking (the default). The iterations count",
+        "every residual evaluation (line-search trials included); `fact.` counts the fresh tangents.",
         "",
         "Reference, problem 3: endo apex z = "
         f"{LAND_2015_P3_APEX_Z['endo']} mm, epi apex z = {LAND_2015_P3_APEX_Z['epi']} mm (Pezzuto's axisymmetric "
@@ -68,7 +100,7 @@ def to_markdown(runs: list[dict]) -> str:
             f"## Problem {problem}",
             "",
             "| mesh | formulation | Newton | cells | dofs | endo apex z | epi apex z | J min..max | V_cav [mm^3] | "
-            "Newton its per step | wall [s] | log r_k+1 / log r_k (last step, above round-off) |",
+            "Newton its in load steps (per step), fact. | wall [s] | log r_k+1 / log r_k (last step) |",
             "|---|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         rows = sorted(
@@ -77,12 +109,19 @@ def to_markdown(runs: list[dict]) -> str:
         for r in rows:
             its = r["iterations"]
             ratios = ", ".join(f"{q:.2f}" for q in quadratic(r["residuals"]))
+            newton = r["newton"] + (f" + {r['line_search']}" if r.get("line_search", "residual") != "residual" else "")
+            fact = f", {r['factorizations']}" if r.get("factorizations") else ""
             lines.append(
-                f"| {r['resolution']} | {r['formulation']} | {r['newton']} | {r['cells']} | {r['num_dofs']} | {r['endo_apex_z']:.4f} | "
-                f"{r['epi_apex_z']:.4f} | {r['min_J']:.4f}..{r['max_J']:.4f} | {r['cavity_volume']:.1f} | "
-                f"{sum(its)} in {len(its)} ({sum(its) / max(len(its), 1):.1f}) | {r['wall_time']:.0f} | {ratios} |"
+                f"| {r['resolution']} | {r['formulation']} | {newton} | {r['cells']} | {r['num_dofs']} | "
+                f"{r['endo_apex_z']:.4f} | {r['epi_apex_z']:.4f} | {r['min_J']:.4f}..{r['max_J']:.4f} | "
+                f"{r['cavity_volume']:.1f} | {sum(its)} in {len(its)} ({sum(its) / max(len(its), 1):.1f}){fact} | "
+                f"{r['wall_time']:.0f} | {ratios} |"
             )
-        lines.append("")
+        lines += ["", "Apex z under refinement:", "", *convergence_lines(runs, problem), ""]
+        if str(problem) in notes.get("convergence", {}):
+            lines += [notes["convergence"][str(problem)], ""]
+    if notes.get("penalty_newton"):
+        lines += ["## Full Newton for the penalty", "", *notes["penalty_newton"], ""]
     done = {(r["problem"], r["resolution"], r["formulation"]) for r in runs}
     missing = [
         f"problem {pr} {res} {f}"
@@ -92,12 +131,13 @@ def to_markdown(runs: list[dict]) -> str:
         if (pr, res, f) not in done
     ]
     if missing:
-        lines += [
-            "Not in this record (not run, or not finished before the deadline on a machine shared by ~20 processes,",
-            "load 8-17 on 2 cores): " + ", ".join(missing) + ".",
-            "",
-        ]
+        lines += ["Not in this record: " + ", ".join(missing) + ". " + notes.get("missing", ""), ""]
     return "\n".join(lines)
+
+
+def render(payload: dict) -> str:
+    """The whole record: the Land runs, then the heart."""
+    return to_markdown(payload["runs"], payload.get("notes")) + heart_markdown(payload.get("heart", []))
 
 
 def flatten(d: dict, prefix: str = "") -> dict:
@@ -117,24 +157,14 @@ def heart(formulation: str, resolution: str, cycles: int) -> dict:
 
     from heartpatch.calibration import default_calibration_dir
     from heartpatch.config import load_case, with_overrides
-    from heartpatch.heart import build_activation, build_circulation, build_heart
-    from heartpatch.heartbeat import CoupledHeartbeat, TimeStepping
+    from heartpatch.heart import build_heart, coupled_heartbeat
     from heartpatch.run import cycle_metrics, heartbeat_traces
 
     overrides = {"geometry.resolution": resolution, "numerics.incompressibility": formulation}
     cfg = with_overrides(load_case(default_calibration_dir() / "healthy.toml"), overrides, "benchmark")
     t0 = time.perf_counter()
     model = build_heart(cfg)
-    circ = build_circulation(cfg)
-    h = cfg.heartbeat
-    hb = CoupledHeartbeat(
-        model.mechanics,
-        model.solver,
-        model.alpha,
-        build_activation(cfg, circ.params),
-        circ,
-        TimeStepping(h.dt_active, h.dt_passive, h.dt_min),
-    )
+    hb = coupled_heartbeat(cfg, model)
     r = hb.run(max_cycles=cycles, tol=1e-3, prefit=True, accelerate=True)
     traces = heartbeat_traces(hb)
     metrics = cycle_metrics(traces, slice(r.cycle_start_index[-1], len(traces["t"])))
@@ -169,7 +199,8 @@ def heart_markdown(records: list[dict]) -> str:
         "## The paper's heart: penalty vs mixed",
         "",
         "Calibrated healthy heart (the paper's law, S_p with K1 = K2 = 100 kPa), prefit + coupled quasi-static",
-        "beat(s); `mixed` discretises the same S_p as the constraint of a P1 pressure. Metrics of the last beat:",
+        "beat(s) (`--cycles N`: up to N beats, stopping once the 0D state is periodic to 1e-3); `mixed` discretises",
+        "the same S_p as the constraint of a P1 pressure. Metrics of the last beat:",
         "",
     ]
     keys = sorted({k for r in records for k in r["metrics_last_cycle"]})
@@ -181,6 +212,11 @@ def heart_markdown(records: list[dict]) -> str:
         )
     for name in ("cycles", "dofs_total", "steps", "newton_iterations", "factorizations", "seconds"):
         lines.append(f"| {name} | " + " | ".join(f"{r[name]:.5g}" for r in records) + " |")
+    lines.append(
+        "| periodicity error (last cycle) | "
+        + " | ".join(f"{r['periodicity_errors'][-1]:.2g}" if r["periodicity_errors"] else "-" for r in records)
+        + " |"
+    )
     lines += ["", 'Residual history of one more step with a fresh tangent every iteration (`newton = "full"`):', ""]
     for r in records:
         res = r["full_newton_step_residuals"]
@@ -196,15 +232,21 @@ def main() -> None:
     parser.add_argument("--resolutions", nargs="+", default=["coarse", "default", "fine"])
     parser.add_argument("--formulations", nargs="+", default=["penalty", "mixed"])
     parser.add_argument("--kappa", type=float, default=1.0e4)
-    parser.add_argument("--newton", choices=["full", "modified"], help="default: full (mixed), modified (penalty)")
+    parser.add_argument("--newton", choices=["full", "modified"], help="default: full")
+    parser.add_argument("--line-search", choices=["residual", "energy"], help="default: energy (penalty), residual")
+    parser.add_argument("--steps", type=int, help="load steps (default: solve_land_ellipsoid's, x2 for the penalty)")
     parser.add_argument("--out", type=Path, default=RESULTS)
     parser.add_argument("--heart", choices=["penalty", "mixed"], help="measure the paper's heart instead")
     parser.add_argument("--heart-resolution", default="coarse")
     parser.add_argument("--cycles", type=int, default=1)
     parser.add_argument("--merge", type=Path, nargs="+", help="merge the records of runs written to other --out")
+    parser.add_argument("--render", action="store_true", help="only rewrite the .md from the .json (and its notes)")
     args = parser.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     path = args.out / "land_ellipsoid.json"
+    if args.render:
+        (args.out / "land_ellipsoid.md").write_text(render(json.loads(path.read_text())))
+        return
     if args.merge:  # runs done in parallel processes, each with its own --out
         payload = json.loads(path.read_text()) if path.exists() else {"runs": [], "heart": []}
         for other in args.merge:
@@ -216,7 +258,7 @@ def main() -> None:
                 payload[name] = [r for r in payload.get(name, []) if tuple(r[f] for f in fields) not in keys] + new
             payload.update({k: v for k, v in extra.items() if k not in ("runs", "heart")})
         path.write_text(json.dumps(payload, indent=2) + "\n")
-        (args.out / "land_ellipsoid.md").write_text(to_markdown(payload["runs"]) + heart_markdown(payload["heart"]))
+        (args.out / "land_ellipsoid.md").write_text(render(payload))
         return
     if args.heart:
         record = heart(args.heart, args.heart_resolution, args.cycles)
@@ -227,15 +269,22 @@ def main() -> None:
             if (x["formulation"], x["resolution"]) != (record["formulation"], record["resolution"])
         ] + [record]
         path.write_text(json.dumps(payload, indent=2) + "\n")
-        (args.out / "land_ellipsoid.md").write_text(to_markdown(payload["runs"]) + heart_markdown(payload["heart"]))
+        (args.out / "land_ellipsoid.md").write_text(render(payload))
         print(json.dumps(record, indent=1), flush=True)
         return
     payload = json.loads(path.read_text()) if path.exists() else {"runs": []}
     for resolution in args.resolutions:
         for problem in args.problems:
             for formulation in args.formulations:
+                penalty = formulation == "penalty"
                 r = solve_land_ellipsoid(
-                    problem, resolution, formulation=formulation, kappa=args.kappa, newton=args.newton
+                    problem,
+                    resolution,
+                    formulation=formulation,
+                    kappa=args.kappa,
+                    newton=args.newton or "full",
+                    line_search=args.line_search or ("energy" if penalty else "residual"),
+                    steps=args.steps or (PENALTY_STEPS[problem] if penalty else None),
                 )
                 record = dataclasses.asdict(r)
                 key = (problem, resolution, formulation, r.kappa)
@@ -248,11 +297,11 @@ def main() -> None:
                     commit=commit(),
                     machine=machine(),
                 )
-                payload["heart"] = json.loads(path.read_text()).get("heart", []) if path.exists() else []
+                if path.exists():  # the heart records and notes written meanwhile by other processes
+                    old = json.loads(path.read_text())
+                    payload.update({k: old[k] for k in ("heart", "notes") if k in old})
                 path.write_text(json.dumps(payload, indent=2) + "\n")
-                (args.out / "land_ellipsoid.md").write_text(
-                    to_markdown(payload["runs"]) + heart_markdown(payload["heart"])
-                )
+                (args.out / "land_ellipsoid.md").write_text(render(payload))
                 print(
                     f"problem {problem} {resolution:8s} {formulation:8s} dofs={r.num_dofs:<7d} "
                     f"endo z = {r.endo_apex_z:.4f} epi z = {r.epi_apex_z:.4f} its = {sum(r.iterations)} "

@@ -31,6 +31,13 @@ the unknown ``w = (u, p)`` unchanged (the pressure rows are part of ``K``, the S
 multipliers only); the saddle-point ``K`` (zero pressure block for J = 1) is factorized by MUMPS with its
 default threshold pivoting.
 
+``line_search="energy"`` (with ``newton="full"``) accepts a step by the energy's slope along it instead of the
+residual norm: for the pure-displacement penalty (the Land et al. 2015 ellipsoid, kappa = 1e4 kPa = 1000 C) the
+Newton step from the last load step raises |R| ~50-500x (kappa (J - 1) of the linearised rotation) although it
+leads to the solution, so residual backtracking accepts only short fractions of it and stalls. Measured on the
+coarse ellipsoid, problem 2 (CPU seconds of one process; benchmarks/results/land_ellipsoid.md): MEASURED.
+Off by default: the heart's solves are unchanged.
+
 ``acceleration="anderson"`` keeps that iteration and its cost (one residual and one back-solve per iteration)
 but combines each step with the last few (Anderson acceleration, type II): on a linear problem this is GMRES
 preconditioned by the last factorization, on the nonlinear one a multisecant quasi-Newton update of the stale
@@ -111,6 +118,16 @@ class NewtonOptions:
         "modified" (default): the tangent is kept across iterations and solves (``reuse_jacobian`` and the
         refresh rules above). "full": a fresh tangent at every iteration (quadratic convergence; no
         acceleration).
+    line_search : str
+        Acceptance of a step along a fresh tangent. "residual" (default): backtracking by halving (down to 1/16)
+        until the merit ``|R|^2`` (+ the weighted volume mismatch) decreases. "energy": for pressure-driven
+        solves (no volume-controlled cavity) along a descent direction of the energy (otherwise "residual"),
+        the step ``s`` where the energy's slope along the Newton direction, ``phi'(s) = R(u + s du) . du``, has
+        dropped to ``search_tolerance |phi'(0)|``, found by regula falsi on its sign change (at most 8 trials;
+        the full step is taken while ``phi'(1) < 0``): the residual may grow while the energy falls (module
+        docstring).
+    search_tolerance : float
+        ``line_search = "energy"``: accept when ``|phi'(s)| <= search_tolerance |phi'(0)|`` (0.8: Crisfield's value).
     """
 
     rtol: float = 1e-7
@@ -130,12 +147,16 @@ class NewtonOptions:
     anderson_keep: bool = True
     blr_tolerance: float = 0.0
     newton: str = "modified"
+    line_search: str = "residual"
+    search_tolerance: float = 0.8
 
     def __post_init__(self):
         if self.acceleration not in ("none", "anderson"):
             raise ValueError(f"acceleration must be 'none' or 'anderson' (got {self.acceleration!r})")
         if self.newton not in ("modified", "full"):
             raise ValueError(f"newton must be 'modified' or 'full' (got {self.newton!r})")
+        if self.line_search not in ("residual", "energy"):
+            raise ValueError(f"line_search must be 'residual' or 'energy' (got {self.line_search!r})")
         if self.newton == "full" and self.acceleration != "none":
             raise ValueError("newton = 'full' takes a fresh tangent at every iteration: acceleration must be 'none'")
 
@@ -453,6 +474,11 @@ class BorderedNewton:
             u_old = u.x.petsc_vec.copy()
             p_old = p.copy()
             step = 1.0
+            # line_search = "energy": phi'(s) = R(u + s du) . du, the energy's slope along a descent step
+            slope0 = self.b.dot(du) if fresh and o.line_search == "energy" and not controlled else 0.0
+            energy = slope0 < 0.0
+            trials = 0
+            lo, hi = (0.0, slope0), None  # bracket of the slope's sign change: (step, phi') with phi' < 0, > 0
             while True:
                 u.x.petsc_vec.waxpy(step, du, u_old)
                 u.x.scatter_forward()
@@ -464,9 +490,23 @@ class BorderedNewton:
                     self.trace.append((it, fresh, step, rnorm, new_rnorm, np.abs(g).max(initial=0.0)))
                 finite = np.isfinite(new_rnorm) and np.all(np.isfinite(g))
                 new_merit = merit(new_rnorm, g, W)
-                if finite and (new_merit < old_merit or converged(new_rnorm, g, W)):
+                if energy and finite:
+                    slope = self.b.dot(du)
+                    if converged(new_rnorm, g, W) or abs(slope) <= o.search_tolerance * abs(slope0):
+                        break
+                    if slope < 0.0 and step == 1.0:
+                        break  # the energy still decreases at the full step: take it
+                    if slope < 0.0:
+                        lo = (step, slope)
+                    else:
+                        hi = (step, slope)
+                elif finite and (new_merit < old_merit or converged(new_rnorm, g, W)):
                     break
-                if not fresh or step < 1.0 / 16 or it >= o.max_iterations:
+                elif energy:
+                    hi = None  # NaN (an inverted element): bisect toward the last admissible step
+                trials += 1
+                exhausted = step < 1.0 / 16 if not energy else trials >= 8
+                if not fresh or exhausted or it >= o.max_iterations:
                     # revert to the last iterate
                     u_old.copy(u.x.petsc_vec)
                     u.x.scatter_forward()
@@ -480,7 +520,14 @@ class BorderedNewton:
                         )
                     new_rnorm, g, W, dW = self._residual(controlled, target, p)
                     break
-                step *= 0.5
+                if energy and hi is not None:
+                    # regula falsi for phi'(s) = 0 in [lo, hi], kept 10 % inside the bracket
+                    (s0, f0), (s1, f1) = lo, hi
+                    step = float(np.clip(s0 - f0 * (s1 - s0) / (f1 - f0), s0 + 0.1 * (s1 - s0), s1 - 0.1 * (s1 - s0)))
+                elif energy:
+                    step = 0.5 * (lo[0] + step)
+                else:
+                    step *= 0.5
             u_old.destroy()
             # poor contraction (or a rejected stale step): fresh tangent at the next iteration
             ratio = merit(new_rnorm, g, W) / old_merit

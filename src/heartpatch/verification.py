@@ -345,7 +345,10 @@ class LandEllipsoidResult:
     endo_apex_z, epi_apex_z : deformed z of the endo- (0, 0, -17) and epicardial (0, 0, -20) apex [mm].
     num_dofs : global unknowns; cells : tetrahedra; iterations : Newton iterations per converged load step;
     residuals : the residual norms of every iteration of the last load step (the convergence history);
-    min_J, max_J : extremes of det F at degree-2 quadrature points; cavity_volume [mm^3]; wall_time [s].
+    min_J, max_J : extremes of det F at degree-2 quadrature points; cavity_volume [mm^3]; wall_time [s];
+    line_search : the fresh-tangent step acceptance (:class:`~heartpatch.solver.NewtonOptions`); steps : nominal
+    load steps; factorizations : tangents factorized (iterations count every residual, line-search trials too);
+    cpu_time : CPU seconds of this process (the wall time on a shared machine is mostly waiting).
     """
 
     problem: int
@@ -363,6 +366,10 @@ class LandEllipsoidResult:
     max_J: float
     cavity_volume: float
     wall_time: float
+    line_search: str = "residual"
+    steps: int = 0
+    factorizations: int = 0
+    cpu_time: float = 0.0
 
 
 def _ellipsoid_t(rho: np.ndarray, z: np.ndarray) -> np.ndarray:
@@ -421,40 +428,21 @@ def land_ellipsoid_fibers(mesh, quadrature_degree: int) -> tuple:
     return tuple(out)
 
 
-def solve_land_ellipsoid(
+def land_ellipsoid_mechanics(
     problem: int,
     resolution: str = "coarse",
     *,
     formulation: str = "mixed",
     kappa: float = PENALTY_KAPPA,
-    newton: str | None = None,
-    steps: int | None = None,
     quadrature_degree: int = 4,
     geometry=None,
     comm: MPI.Comm = MPI.COMM_WORLD,
-) -> LandEllipsoidResult:
-    """Solve Land et al. 2015 problem 2 or 3 on the truncated ellipsoid ``LVParameters.land2015()``, base fixed.
-
-    The heart's own path: :class:`~heartpatch.mechanics.CardiacMechanics` (``incompressibility =
-    formulation``), :class:`~heartpatch.solver.BorderedNewton` and :func:`~heartpatch.inflation.inflate`, which
-    ramps the pressure and (problem 3) T_a together and cuts the load step on failure.
-
-    Parameters
-    ----------
-    problem : 2 or 3.
-    resolution : "coarse", "default" or "fine" (the LV mesh sizes of :mod:`heartpatch.geometry`).
-    formulation : "penalty" (pure displacement, U(J) of bulk modulus ``kappa``) or "mixed" (Taylor-Hood P2-P1;
-        ``kappa = inf`` enforces J = 1).
-    newton : "full" (fresh tangent every iteration) or "modified"; default "full" for "mixed" and "modified" for
-        "penalty" (full Newton from the last load step diverges for the P2 penalty at kappa = 1e4 kPa: its first
-        step raises |R| ~300x and the next explodes; the stale tangent of modified Newton is what converges there).
-    steps : nominal load steps (default 10 for problem 2, 20 for problem 3).
-    """
+):
+    """The unloaded :class:`~heartpatch.mechanics.CardiacMechanics` of Land et al. 2015 problem 2 or 3 and the
+    ``Constant`` of its active tension T_a (kPa, 0 here); arguments as :func:`solve_land_ellipsoid`."""
     from heartpatch import geometry as geo_mod
     from heartpatch.constitutive import ConstantActiveTension, Myocardium, split_volumetric
-    from heartpatch.inflation import inflate
     from heartpatch.mechanics import CardiacMechanics
-    from heartpatch.solver import BorderedNewton, NewtonOptions
 
     if problem not in LAND_ELLIPSOID_PROBLEMS:
         raise ConfigError(f"problem must be 2 or 3, got {problem}")
@@ -462,8 +450,6 @@ def solve_land_ellipsoid(
         raise ConfigError(f"formulation must be 'penalty' or 'mixed', got {formulation!r}")
     if formulation == "penalty" and not math.isfinite(kappa):
         raise ConfigError("the penalty formulation needs a finite kappa")
-    newton = newton or ("full" if formulation == "mixed" else "modified")
-    start = time.perf_counter()
     spec = LAND_ELLIPSOID_PROBLEMS[problem]
     geo = geometry or geo_mod.lv_ellipsoid(geo_mod.LVParameters.land2015(), resolution=resolution, comm=comm)
     mesh = geo.mesh
@@ -487,7 +473,58 @@ def solve_land_ellipsoid(
         incompressibility=formulation,
         volumetric=volumetric,
     )
-    options = NewtonOptions(rtol=1e-9, atol=1e-11, max_iterations=25 if newton == "full" else 60, newton=newton)
+    return mech, T_a
+
+
+def solve_land_ellipsoid(
+    problem: int,
+    resolution: str = "coarse",
+    *,
+    formulation: str = "mixed",
+    kappa: float = PENALTY_KAPPA,
+    newton: str | None = None,
+    line_search: str = "residual",
+    steps: int | None = None,
+    quadrature_degree: int = 4,
+    geometry=None,
+    comm: MPI.Comm = MPI.COMM_WORLD,
+) -> LandEllipsoidResult:
+    """Solve Land et al. 2015 problem 2 or 3 on the truncated ellipsoid ``LVParameters.land2015()``, base fixed.
+
+    The heart's own path: :class:`~heartpatch.mechanics.CardiacMechanics` (``incompressibility =
+    formulation``), :class:`~heartpatch.solver.BorderedNewton` and :func:`~heartpatch.inflation.inflate`, which
+    ramps the pressure and (problem 3) T_a together and cuts the load step on failure.
+
+    Parameters
+    ----------
+    problem : 2 or 3.
+    resolution : "coarse", "default" or "fine" (the LV mesh sizes of :mod:`heartpatch.geometry`).
+    formulation : "penalty" (pure displacement, U(J) of bulk modulus ``kappa``) or "mixed" (Taylor-Hood P2-P1;
+        ``kappa = inf`` enforces J = 1).
+    newton : "full" (fresh tangent every iteration) or "modified"; default "full" for "mixed" and "modified" for
+        "penalty" (full Newton from the last load step diverges for the P2 penalty at kappa = 1e4 kPa: its first
+        step raises |R| ~300x and the next explodes; the stale tangent of modified Newton is what converges there).
+    steps : nominal load steps (default 10 for problem 2, 20 for problem 3).
+    """
+    from heartpatch.inflation import inflate
+    from heartpatch.solver import BorderedNewton, NewtonOptions
+
+    newton = newton or ("full" if formulation == "mixed" else "modified")
+    start, cpu_start = time.perf_counter(), time.process_time()
+    mech, T_a = land_ellipsoid_mechanics(
+        problem,
+        resolution,
+        formulation=formulation,
+        kappa=kappa,
+        quadrature_degree=quadrature_degree,
+        geometry=geometry,
+        comm=comm,
+    )
+    mesh = mech.geometry.mesh
+    spec = LAND_ELLIPSOID_PROBLEMS[problem]
+    options = NewtonOptions(
+        rtol=1e-9, atol=1e-11, max_iterations=25 if newton == "full" else 60, newton=newton, line_search=line_search
+    )
     solver = BorderedNewton(mech, options)
     solver.trace = []
     steps = steps or (10 if problem == 2 else 20)
@@ -525,4 +562,8 @@ def solve_land_ellipsoid(
         max_J=mesh.comm.allreduce(float(J_vals.max()), op=MPI.MAX),
         cavity_volume=mech.cavity_volume("LV"),
         wall_time=time.perf_counter() - start,
+        line_search=line_search,
+        steps=steps,
+        factorizations=int(solver.stats.factorizations),
+        cpu_time=time.process_time() - cpu_start,
     )
