@@ -33,8 +33,6 @@ import heartpatch  # noqa: F401  (MPI before dolfinx)
 from heartpatch.verification import LAND_2015_P3_APEX_Z, solve_land_ellipsoid
 
 ORDER = {"coarse": 0, "default": 1, "fine": 2}
-#: load steps of the penalty runs (twice the mixed runs': its full-Newton basin is smaller, see the record)
-PENALTY_STEPS = {2: 20, 3: 40}
 
 
 def quadratic(residuals: list[float]) -> list[float]:
@@ -84,10 +82,11 @@ def to_markdown(runs: list[dict], notes: dict | None = None) -> str:
         "fixed, the load (pressure, and T_a for problem 3) ramped together by `inflation.inflate` in equal steps",
         "with step cutting. Newton: `full` (fresh tangent every iteration) for every run. `penalty`: pure",
         "displacement with U(J) = kappa/4 (J^2 - 1 - 2 ln J), full Newton with the energy line search",
-        '(`NewtonOptions.line_search = "energy"`) and twice the load steps of the mixed runs; `mixed`: Taylor-Hood',
-        "P2-P1 with the pressure the multiplier of the same law ((U'(J) + p)/kappa = 0), so both discretise the",
-        "same continuous problem; kappa = 1e4 kPa, residual-norm backtracking (the default). The iterations count",
-        "every residual evaluation (line-search trials included); `fact.` counts the fresh tangents.",
+        '(`NewtonOptions.line_search = "energy"`) and four times the load steps of the mixed runs; `mixed`:',
+        "Taylor-Hood P2-P1 with the pressure the multiplier of the same law ((U'(J) + p)/kappa = 0), so both",
+        "discretise the same continuous problem; kappa = 1e4 kPa, residual-norm backtracking (the default). The",
+        "iterations count every residual evaluation (line-search trials included); `fact.` counts the fresh tangents;",
+        "CPU seconds in the notes (the machine was shared: wall times are mostly waiting).",
         "",
         "Reference, problem 3: endo apex z = "
         f"{LAND_2015_P3_APEX_Z['endo']} mm, epi apex z = {LAND_2015_P3_APEX_Z['epi']} mm (Pezzuto's axisymmetric "
@@ -233,8 +232,10 @@ def main() -> None:
     parser.add_argument("--formulations", nargs="+", default=["penalty", "mixed"])
     parser.add_argument("--kappa", type=float, default=1.0e4)
     parser.add_argument("--newton", choices=["full", "modified"], help="default: full")
-    parser.add_argument("--line-search", choices=["residual", "energy"], help="default: energy (penalty), residual")
-    parser.add_argument("--steps", type=int, help="load steps (default: solve_land_ellipsoid's, x2 for the penalty)")
+    parser.add_argument(
+        "--line-search", choices=["residual", "energy"], help="default: energy (penalty), residual (mixed)"
+    )
+    parser.add_argument("--steps", type=int, help="default: solve_land_ellipsoid's")
     parser.add_argument("--out", type=Path, default=RESULTS)
     parser.add_argument("--heart", choices=["penalty", "mixed"], help="measure the paper's heart instead")
     parser.add_argument("--heart-resolution", default="coarse")
@@ -276,15 +277,14 @@ def main() -> None:
     for resolution in args.resolutions:
         for problem in args.problems:
             for formulation in args.formulations:
-                penalty = formulation == "penalty"
                 r = solve_land_ellipsoid(
                     problem,
                     resolution,
                     formulation=formulation,
                     kappa=args.kappa,
-                    newton=args.newton or "full",
-                    line_search=args.line_search or ("energy" if penalty else "residual"),
-                    steps=args.steps or (PENALTY_STEPS[problem] if penalty else None),
+                    newton=args.newton,
+                    line_search=args.line_search,
+                    steps=args.steps,
                 )
                 record = dataclasses.asdict(r)
                 key = (problem, resolution, formulation, r.kappa)

@@ -24,9 +24,9 @@ P2_TOL = {"mixed": 0.5, "penalty": 1.5}
 
 
 _SOLVED: dict = {}
-#: the penalty path is not tested here: on the coarse mesh it needs > 1 h of tiny load steps (full Newton has no
-#: basin at kappa = 1e4 kPa; see benchmarks/results/land_ellipsoid.md) - a benchmark, not a test
-FORMULATIONS = ["mixed"]  # ~3.5 min on one busy core
+#: mixed: ~3.5 min on one busy core; penalty: full Newton with the energy line search in 40 load steps, 68 s CPU
+#: (the residual backtracking stalls there and modified Newton needs > 1 h: benchmarks/results/land_ellipsoid.md)
+FORMULATIONS = ["mixed", pytest.param("penalty", marks=pytest.mark.slow)]
 
 
 def problem2(formulation):
@@ -71,8 +71,8 @@ def test_problem2_apex_on_the_coarse_mesh(f):
 
 @pytest.mark.parametrize("f", FORMULATIONS)
 def test_newton_on_problem2(f):
-    """Mixed, fresh tangent every iteration: a few iterations per load step, the last ones quadratic. Penalty:
-    the project's modified Newton (full Newton has no basin there) converges."""
+    """Fresh tangent every iteration: a few iterations per load step, the last ones quadratic (the penalty's last
+    residual is at its round-off floor, ~1e-9 with kappa = 1e4 kPa: only its best ratio is quadratic)."""
     r = problem2(f)
     rel = [x / max(r.residuals) for x in r.residuals]
     ratios = [math.log(b) / math.log(a) for a, b in zip(rel, rel[1:], strict=False) if a < 1e-2 and b > 1e-12]
@@ -80,4 +80,6 @@ def test_newton_on_problem2(f):
         assert ratios and min(ratios) > 1.7, (f, rel)
         assert max(r.iterations) <= 10, (f, r.iterations)
     else:
-        assert r.newton == "modified" and rel[-1] < 1e-8
+        assert (r.newton, r.line_search) == ("full", "energy"), r
+        assert ratios and max(ratios) > 1.7, (f, rel)
+        assert max(r.iterations) < 25 and r.iterations[-1] <= 6, (f, r.iterations)

@@ -483,7 +483,7 @@ def solve_land_ellipsoid(
     formulation: str = "mixed",
     kappa: float = PENALTY_KAPPA,
     newton: str | None = None,
-    line_search: str = "residual",
+    line_search: str | None = None,
     steps: int | None = None,
     quadrature_degree: int = 4,
     geometry=None,
@@ -501,15 +501,20 @@ def solve_land_ellipsoid(
     resolution : "coarse", "default" or "fine" (the LV mesh sizes of :mod:`heartpatch.geometry`).
     formulation : "penalty" (pure displacement, U(J) of bulk modulus ``kappa``) or "mixed" (Taylor-Hood P2-P1;
         ``kappa = inf`` enforces J = 1).
-    newton : "full" (fresh tangent every iteration) or "modified"; default "full" for "mixed" and "modified" for
-        "penalty" (full Newton from the last load step diverges for the P2 penalty at kappa = 1e4 kPa: its first
-        step raises |R| ~300x and the next explodes; the stale tangent of modified Newton is what converges there).
-    steps : nominal load steps (default 10 for problem 2, 20 for problem 3).
+    newton : "full" (default: a fresh tangent every iteration) or "modified".
+    line_search : acceptance of a full-Newton step (:class:`~heartpatch.solver.NewtonOptions`); default "energy"
+        for "penalty" (its Newton steps raise |R| 50-500x while the energy falls, and the residual backtracking
+        stalls: benchmarks/results/land_ellipsoid.md), "residual" for "mixed".
+    steps : nominal load steps (default 10 for problem 2, 20 for problem 3; four times that for "penalty", whose
+        full-Newton basin is smaller).
     """
     from heartpatch.inflation import inflate
     from heartpatch.solver import BorderedNewton, NewtonOptions
 
-    newton = newton or ("full" if formulation == "mixed" else "modified")
+    penalty = formulation == "penalty"
+    newton = newton or "full"
+    line_search = line_search or ("energy" if penalty and newton == "full" else "residual")
+    steps = steps or (10 if problem == 2 else 20) * (4 if penalty else 1)
     start, cpu_start = time.perf_counter(), time.process_time()
     mech, T_a = land_ellipsoid_mechanics(
         problem,
@@ -527,7 +532,6 @@ def solve_land_ellipsoid(
     )
     solver = BorderedNewton(mech, options)
     solver.trace = []
-    steps = steps or (10 if problem == 2 else 20)
     loads = {T_a: spec["T_a"]} if spec["T_a"] else None
     marks = [0]
 
