@@ -35,8 +35,10 @@ default threshold pivoting.
 residual norm: for the pure-displacement penalty (the Land et al. 2015 ellipsoid, kappa = 1e4 kPa = 1000 C) the
 Newton step from the last load step raises |R| ~50-500x (kappa (J - 1) of the linearised rotation) although it
 leads to the solution, so residual backtracking accepts only short fractions of it and stalls. Measured on the
-coarse ellipsoid, problem 2 (CPU seconds of one process; benchmarks/results/land_ellipsoid.md): MEASURED.
-Off by default: the heart's solves are unchanged.
+coarse ellipsoid, problem 2, 10 kPa (benchmarks/results/land_ellipsoid.md): residual backtracking converged only
+load increments of 0.031 kPa (14-17 iterations each); the energy line search converges 0.25 kPa increments in
+6-23 iterations and the whole problem in 40 steps with 266 iterations (238 factorizations, 68 s CPU), the last
+ones quadratic; modified Newton had not finished after 85 s CPU. Off by default: the heart's solves are unchanged.
 
 ``acceleration="anderson"`` keeps that iteration and its cost (one residual and one back-solve per iteration)
 but combines each step with the last few (Anderson acceleration, type II): on a linear problem this is GMRES
