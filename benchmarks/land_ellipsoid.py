@@ -86,7 +86,8 @@ def to_markdown(runs: list[dict], notes: dict | None = None) -> str:
         "Taylor-Hood P2-P1 with the pressure the multiplier of the same law ((U'(J) + p)/kappa = 0), so both",
         "discretise the same continuous problem; kappa = 1e4 kPa, residual-norm backtracking (the default). The",
         "iterations count every residual evaluation (line-search trials included); `fact.` counts the fresh tangents;",
-        "CPU seconds in the notes (the machine was shared: wall times are mostly waiting).",
+        "the machine was shared (niced runs): the wall times are mostly waiting, the CPU seconds are the cost",
+        "(not recorded for the earlier mixed runs).",
         "",
         "Reference, problem 3: endo apex z = "
         f"{LAND_2015_P3_APEX_Z['endo']} mm, epi apex z = {LAND_2015_P3_APEX_Z['epi']} mm (Pezzuto's axisymmetric "
@@ -99,8 +100,8 @@ def to_markdown(runs: list[dict], notes: dict | None = None) -> str:
             f"## Problem {problem}",
             "",
             "| mesh | formulation | Newton | cells | dofs | endo apex z | epi apex z | J min..max | V_cav [mm^3] | "
-            "Newton its in load steps (per step), fact. | wall [s] | log r_k+1 / log r_k (last step) |",
-            "|---|---|---|---|---|---|---|---|---|---|---|---|",
+            "Newton its in load steps (per step), fact. | wall [s] | CPU [s] | log r_k+1 / log r_k (last step) |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         rows = sorted(
             (r for r in runs if r["problem"] == problem), key=lambda r: (ORDER[r["resolution"]], r["formulation"])
@@ -114,7 +115,7 @@ def to_markdown(runs: list[dict], notes: dict | None = None) -> str:
                 f"| {r['resolution']} | {r['formulation']} | {newton} | {r['cells']} | {r['num_dofs']} | "
                 f"{r['endo_apex_z']:.4f} | {r['epi_apex_z']:.4f} | {r['min_J']:.4f}..{r['max_J']:.4f} | "
                 f"{r['cavity_volume']:.1f} | {sum(its)} in {len(its)} ({sum(its) / max(len(its), 1):.1f}){fact} | "
-                f"{r['wall_time']:.0f} | {ratios} |"
+                f"{r['wall_time']:.0f} | {f'{cpu:.0f}' if (cpu := r.get('cpu_time')) else '-'} | {ratios} |"
             )
         lines += ["", "Apex z under refinement:", "", *convergence_lines(runs, problem), ""]
         if str(problem) in notes.get("convergence", {}):
