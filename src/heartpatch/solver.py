@@ -537,7 +537,7 @@ class BorderedNewton:
                 self._have_jacobian = False
             elif accelerate and (ratio > o.stall_ratio**2 or it >= o.max_iterations // 2):
                 self._have_jacobian = False  # stalled (or rejected) accelerated step: fresh tangent now
-            if ratio >= 1.0:
+            if ratio >= 1.0 and not energy:  # (the energy line search takes steps that raise |R|)
                 self.stats.rejected_steps += 1
             rnorm = new_rnorm
         self._solves_since_refresh += 1
