@@ -1,11 +1,15 @@
 """The paper calibration's record as a benchmark result: every coupled 3D design, its cost and its errors.
 
-    python benchmarks/calibration.py CALIBRATION_DIR [--name calibration]
+    python benchmarks/calibration.py CALIBRATION_DIR [--probe RUN_DIR ...] [--name calibration]
 
 CALIBRATION_DIR is the ``--out`` of ``heartpatch calibrate paper`` (``calibration.json`` and ``design_<k>/run``).
 Writes ``benchmarks/results/<name>.{md,json}``: the targets, each design's unknowns, its 3D LV/RV metrics and
 errors against the paper's healthy heart, the cycles and seconds of its 3D run, the surrogate solve that proposed
-the next design, and the activation during filling of the stored design.
+the next design, and the activation during filling of every design, recomputed from its run's traces
+(:func:`heartpatch.calibration.pvsurrogate.alpha_during_filling`: the criterion alpha < 1 % of its peak while the
+inflow valve is open, and its isovolumic bound, the alpha at which a quasi-static ventricle's inflow valve opens
+whatever the timing of the relaxation). ``--probe`` adds other coupled runs of the calibrated heart (a directory
+with ``activation.csv`` and ``run/``, e.g. another ``t_off`` per ventricle) to the filling table.
 """
 
 from __future__ import annotations
@@ -14,12 +18,52 @@ import argparse
 import json
 from pathlib import Path
 
+import numpy as np
 from _common import commit, machine, write
+
+from heartpatch.activation import ActivationTable
+from heartpatch.calibration.pvsurrogate import alpha_during_filling
+from heartpatch.rundir import RunDirectory
+
+
+def filling(run_dir: Path, T: float) -> dict:
+    """alpha during filling over the last cycle of the coupled run in ``run_dir/run`` (its table
+    ``run_dir/activation.csv`` gives each ventricle's t_off: the first time after its peak with alpha = 0)."""
+    traces = RunDirectory(run_dir / "run").read_traces()
+    t = np.asarray(traces["t"])
+    sl = slice(int(np.searchsorted(t, t[-1] - T - 1e-9)), t.size)
+    rec = alpha_during_filling(traces, sl)
+    table = ActivationTable.read_csv(run_dir / "activation.csv", T)
+    for c, f in rec.items():
+        a = table.alpha[c]
+        after = np.flatnonzero((np.arange(a.size) > np.argmax(a)) & (a == 0.0))
+        f["t_off_s"] = float(table.t[after[0]]) if after.size else None
+        i = np.flatnonzero(np.asarray(traces["q_mv" if c == "LV" else "q_tv"])[sl] > 0.0)
+        f["inflow_valve_opens_s"] = float(np.mod(t[sl][i[0]], T)) if i.size else None
+    return rec
+
+
+def _filling_row(label: str, rec: dict) -> str:
+    cells = [label]
+    for c in ("LV", "RV"):
+        f = rec[c]
+        b = f.get("isovolumic_bound") or {}
+        cells += [
+            f"{f['t_off_s']:.3f}" if f["t_off_s"] is not None else "-",
+            f"{f['inflow_valve_opens_s']:.3f}" if f["inflow_valve_opens_s"] is not None else "-",
+            f"{f['max_alpha_over_peak']:.4f}",
+            f"{f['filling_time_with_alpha_above_1pct_s'] * 1e3:.0f}",
+            f"{b['alpha_over_peak']:.4f}" if b else "-",
+            f"{b['p_at_zero_alpha_mmhg']:.2f} / {b['p_atrium_mmhg']:.2f}" if b else "-",
+        ]
+    met = all(rec[c]["criterion_met"] for c in ("LV", "RV"))
+    return "| " + " | ".join(cells) + f" | {met} |"
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("directory", type=Path)
+    ap.add_argument("--probe", type=Path, action="append", default=[], help="another run of the calibrated heart")
     ap.add_argument("--name", default="calibration")
     args = ap.parse_args()
     rec = json.loads((args.directory / "calibration.json").read_text())
@@ -38,9 +82,11 @@ def main() -> None:
                 "periodicity_errors": run["periodicity_errors"],
                 "seconds_per_cycle": run["seconds_per_cycle"],
                 "surrogate_beats": (h.get("surrogate") or {}).get("solve", {}).get("surrogate_beats"),
+                "filling": filling(args.directory / f"design_{k}", rec["T_s"]),
             }
         )
-    data = {"machine": machine(), "commit": commit(), "record": str(args.directory), "designs": rows}
+    probes = {str(p): filling(p, rec["T_s"]) for p in args.probe}
+    data = {"machine": machine(), "commit": commit(), "record": str(args.directory), "designs": rows, "probes": probes}
     data.update({k: rec[k] for k in ("targets", "achieved", "alpha_during_filling", "design", "seconds")})
     t = rec["targets"]
     md = [
@@ -75,14 +121,16 @@ def main() -> None:
         + f"; EF {a['LV_ef_absolute']:+.4f}; RV peak {a['RV_p_peak_mmhg']:.1f} mmHg; "
         f"SV_RV vs SV_LV {a['RV_sv_relative_to_LV']:+.2%}; met: {a['met']}",
         "",
-        "activation during filling (inflow valve open, last cycle): "
-        + "; ".join(
-            f"{c}: max alpha/peak {f['max_alpha_over_peak']:.3g}, alpha = 0 over "
-            f"{f['filling_time_with_alpha_zero_share']:.1%} of the filling time, alpha > 1 % of peak for "
-            f"{f['filling_time_with_alpha_above_1pct_s'] * 1e3:.0f} ms after the valve opens"
-            for c, f in rec["alpha_during_filling"].items()
-            if isinstance(f, dict)
-        ),
+        "activation during filling (inflow valve open, last cycle), recomputed from each run's traces; criterion: "
+        "alpha < 1 % of its peak whenever the inflow valve is open. Isovolumic bound: alpha / peak at which the "
+        "inflow valve of a quasi-static ventricle opens whatever the timing of the relaxation, (p_at - p_es) / k "
+        "from p = p_es + k alpha on the last two isovolumic samples; above 0.01 no t_off meets the criterion.",
+        "",
+        "| run | LV t_off s | LV opens s | LV max alpha/peak | LV ms > 1 % | LV bound | LV p_es / p_at mmHg | "
+        "RV t_off s | RV opens s | RV max alpha/peak | RV ms > 1 % | RV bound | RV p_es / p_at mmHg | met |",
+        "|" + "---|" * 14,
+        *(_filling_row(f"design_{r['design']}", r["filling"]) for r in rows),
+        *(_filling_row(f"probe {Path(p).name}", f) for p, f in probes.items()),
         "",
     ]
     write(args.name, data, "\n".join(md))

@@ -439,6 +439,51 @@ def test_systolic_twitch_is_exactly_zero_outside_systole():
         SystolicTwitch({"LV": 1.0}, t_on=0.3, t_peak=0.2, t_off=0.6)
 
 
+def test_systolic_twitch_per_ventricle_t_off():
+    """t_off per ventricle: each alpha_c is exactly 0 from its own t_off to the next onset and positive before it,
+    on the shape, the scalar path and the table; equal ends reproduce the one-t_off shape exactly; a missing
+    ventricle, an end before the peak, or asking a per-ventricle twitch for one common end are refused."""
+    ends = {"LV": 0.6, "RV": 0.52}
+    tw = SystolicTwitch({"LV": 120.0, "RV": 80.0}, t_on=0.2, t_peak=0.38, t_off=ends, T=1.0)
+    assert tw.per_ventricle and tw.ends() == ends
+    t = np.linspace(0.0, 2.0, 4001)
+    tm = np.mod(t, 1.0)
+    table = tw.table(dt=5e-3)
+    for c, t_off in ends.items():
+        a = tw(t, c)
+        off = (tm < 0.2) | (tm >= t_off)
+        assert np.all(a[off] == 0.0) and np.all(a[~off & (tm > 0.2)] > 0.0), c
+        assert all(tw(x, c) == pytest.approx(tw(np.array([x]), c)[0]) for x in (0.3, 0.5, 0.55, 0.61, 1.45))
+        tab = np.array([table(x, c) for x in t])
+        assert np.all(tab[off] == 0.0) and np.max(np.abs(tab - a)) < 0.01 * tw.peak[c], c
+    # the RV relaxes faster: its quarter cosine spans 0.14 s instead of 0.22 s
+    assert tw(0.45, "RV") / 80.0 == pytest.approx(np.cos(0.5 * np.pi * 0.07 / 0.14))
+    common = SystolicTwitch({"LV": 120.0, "RV": 80.0}, t_on=0.2, t_peak=0.38, t_off=0.6)
+    same = SystolicTwitch({"LV": 120.0, "RV": 80.0}, t_on=0.2, t_peak=0.38, t_off={"LV": 0.6, "RV": 0.6})
+    assert not same.per_ventricle and same.end() == 0.6
+    for c in ("LV", "RV"):
+        assert np.array_equal(common(t, c), same(t, c))
+        assert np.array_equal(common.table().alpha[c], same.table().alpha[c])
+    with pytest.raises(ConfigError, match="no entry for RV"):
+        SystolicTwitch({"LV": 1.0, "RV": 1.0}, t_off={"LV": 0.6})
+    with pytest.raises(ConfigError, match="t_on < t_peak < t_off"):
+        SystolicTwitch({"LV": 1.0, "RV": 1.0}, t_off={"LV": 0.6, "RV": 0.3})
+    with pytest.raises(ConfigError, match="name the ventricle"):
+        tw.shape(t)
+
+
+def test_stored_calibration_table_is_the_one_t_off_twitch():
+    """The old behaviour stays reachable: the one-t_off SystolicTwitch of the stored coarse record reproduces its
+    activation.csv (to the table's 8 significant digits) on the same time grid."""
+    cal = load_calibration(default_calibration_dir("coarse"))
+    sh = cal.record["activation_shape"]
+    tw = SystolicTwitch(sh["peak_kpa"], sh["t_on_s"], sh["t_peak_s"], sh["t_off_s"], sh["T_s"])
+    table = tw.table()
+    assert np.allclose(table.t, cal.activation.t, rtol=0, atol=1e-9)
+    for c in ("LV", "RV"):
+        assert np.max(np.abs(table.alpha[c] - cal.activation.alpha[c])) < 1e-5 * sh["peak_kpa"][c]
+
+
 def _known_laws():
     """Surrogate ventricles of the size of the paper's healthy heart (LV ~12 mmHg at 214 mL, RV ~5 at 160 mL)."""
     B = np.log(1.6 / 0.1) / 67e3
@@ -522,10 +567,11 @@ def test_stored_paper_calibration_meets_the_targets():
     assert errors == json.loads(json.dumps(rec["achieved"]["errors"]))
     assert rec["achieved"]["periodicity_error"] < 1e-3
     shape = rec["activation_shape"]
+    ends = shape["t_off_s"] if isinstance(shape["t_off_s"], dict) else dict.fromkeys(("LV", "RV"), shape["t_off_s"])
     for c in ("LV", "RV"):
         t = np.linspace(0.0, cal.activation.T, 2001)
         a = np.array([cal.activation(x, c) for x in t])
-        passive = (t < shape["t_on_s"]) | (t >= shape["t_off_s"])
+        passive = (t < shape["t_on_s"]) | (t >= ends[c])
         assert np.all(a[passive] == 0.0) and a.max() == pytest.approx(shape["peak_kpa"][c], rel=1e-3)
         assert rec["alpha_during_filling"][c]["alpha_at_cycle_start_kpa"] == 0.0
         assert rec["alpha_during_filling"][c]["filling_time_with_alpha_zero_share"] > 0.9
@@ -534,6 +580,80 @@ def test_stored_paper_calibration_meets_the_targets():
     for k in ("R_ar_sys", "C_ar_sys", "p_ven_sys_0"):
         assert case.circulation.parameters[k] == pytest.approx(rec["design"][k])
     assert {k: getattr(case.material, k) for k in cal.material} == cal.material
+
+
+def test_stored_calibration_filling_record_is_the_table_at_the_valve_openings():
+    """The filling criterion of the stored record (alpha < 1 % of its peak while the inflow valve is open, last
+    cycle), recomputed from the stored table and the record's valve-opening times and filling durations, not read
+    from a flag: the recorded largest alpha / peak during filling is the table's over the open interval, the
+    recorded verdict is that one's, and a failed criterion is explained by the isovolumic bound (the alpha /
+    peak at which the valve must open whatever t_off, above the threshold), with alpha exactly 0 from t_off on."""
+    from heartpatch.calibration.pvsurrogate import FILLING_ALPHA_THRESHOLD
+
+    cal = load_calibration(default_calibration_dir("coarse"))
+    fill, T = cal.record["alpha_during_filling"], cal.activation.T
+    t_on = cal.record["activation_shape"]["t_on_s"]
+    verdicts = []
+    for c in ("LV", "RV"):
+        f = fill[c]
+        # filling: from the valve's opening to the next onset at least (the recorded duration, a sum over the
+        # trace's steps of up to 20 ms, ends within a step or two after the onset)
+        t_open = f["inflow_valve_opens_s"]
+        assert f["filling_time_s"] >= t_on + T - t_open - 0.02, c
+        t = np.linspace(t_open, t_on + T, 20001)
+        a = np.array([cal.activation(x, c) for x in t])
+        peak = cal.activation.alpha[c].max()
+        worst = a.max() / peak
+        assert worst == pytest.approx(f["max_alpha_over_peak"], rel=1e-3, abs=1e-6), c
+        above = t[a > FILLING_ALPHA_THRESHOLD * peak]
+        s_above = float(above.max() - above.min()) if above.size else 0.0
+        assert s_above == pytest.approx(f["filling_time_with_alpha_above_1pct_s"], abs=5e-3), c
+        met = bool(worst < FILLING_ALPHA_THRESHOLD)
+        assert f["criterion_met"] == met, c
+        verdicts.append(met)
+        t_off = t_open + f["twitch_ends_after_opening_s"]
+        assert np.all(a[t >= t_off + 1e-9] == 0.0), c
+        if not met:
+            bound = f["isovolumic_bound"]
+            assert bound["alpha_over_peak"] > FILLING_ALPHA_THRESHOLD and not bound["timing_can_meet_criterion"], c
+            # the valve opened where the isovolumic pressure p_es + k alpha met the atrial pressure
+            alpha_open = (bound["p_atrium_mmhg"] - bound["p_at_zero_alpha_mmhg"]) / bound["pressure_per_kpa_alpha_mmhg"]
+            assert alpha_open / peak == pytest.approx(bound["alpha_over_peak"], rel=1e-6), c
+            assert worst <= bound["alpha_over_peak"], c
+    assert fill["criterion_met"] == all(verdicts)
+
+
+@pytest.mark.slow
+def test_filling_onset_alpha_is_set_by_the_isovolumic_bound_not_by_t_off():
+    """Why a per-ventricle t_off cannot make filling passive on a quasi-static heart (~35 s, two surrogate
+    beats): moving the RV's t_off by 100 ms (and the LV's by 50 ms) moves the inflow valve's opening by about as
+    much, but alpha / peak at the opening stays at the isovolumic bound (p_at - p_es) / k of that beat, within the
+    one time step of the trace."""
+    from heartpatch.calibration.pvsurrogate import IDX
+    from heartpatch.circulation import SysPulParameters, ValveLaw
+
+    laws, V_ref = _known_laws(), {"LV": 132.7e3, "RV": 118.9e3}
+    theta = {"alpha_peak_LV": 140.0, "alpha_peak_RV": 110.0, "R_ar_sys": 1.8e-4, "C_ar_sys": 12000.0}
+    theta.update(p_ven_sys_0=2.6, R_ar_pul=1.5e-5)
+    out = []
+    for t_off in (0.6, {"LV": 0.55, "RV": 0.5}):
+        design = Design(theta, SysPulParameters(), SystolicTwitch({"LV": 1.0, "RV": 1.0}, t_off=t_off))
+        _, res = surrogate_beat(design, laws, V_ref, ValveLaw(), dt=2e-3)
+        p, tw = res.pressures(), design.activation()
+        tr = {"t": res.t, "p_LV": p["p_v_l"], "p_RV": p["p_v_r"], "p_at_l": p["p_at_l"], "p_at_r": p["p_at_r"]}
+        tr.update({q: res.states[:, IDX[q]] for q in ("q_mv", "q_av", "q_tv", "q_pv")})
+        tr.update({f"alpha_{c}": tw(res.t, c) for c in ("LV", "RV")})
+        out.append(alpha_during_filling(tr, res.cycle_slice(-1), tw))
+    for c, shift in (("LV", 0.05), ("RV", 0.1)):
+        a, b = out[0][c], out[1][c]
+        assert a["inflow_valve_opens_s"] - b["inflow_valve_opens_s"] == pytest.approx(shift, abs=0.02), c
+        for f in (a, b):
+            bound = f["isovolumic_bound"]["alpha_over_peak"]
+            assert bound > 0.01 and not f["criterion_met"], c
+            assert 0.5 * bound < f["alpha_over_peak_at_opening"] <= bound, c
+        assert b["isovolumic_bound"]["alpha_over_peak"] == pytest.approx(
+            a["isovolumic_bound"]["alpha_over_peak"], rel=0.1
+        )
 
 
 def test_a_resolution_without_a_stored_calibration_is_refused():

@@ -9,8 +9,7 @@ ventricle. That default is a documented starting shape, not a calibrated result.
 
 :class:`SystolicTwitch` is the parametric shape of the paper calibration (SPEC 8: "alpha is zero outside
 systole"): a raised-cosine rise from the onset to the peak and a quarter-cosine relaxation that reaches zero at
-``t_off`` with a finite slope, exactly zero from ``t_off`` to the next onset, so diastolic filling is passive by
-construction.
+``t_off`` (one time, or one per ventricle) with a finite slope, exactly zero from ``t_off`` to the next onset.
 """
 
 from __future__ import annotations
@@ -132,64 +131,99 @@ def default_activation(
 class SystolicTwitch:
     """alpha(t) exactly zero outside systole (SPEC 8): onset ``t_on``, peak at ``t_peak``, zero again at ``t_off``.
 
-    ``alpha_c(t) = peak_c * s(t)`` with ``s = 0.5 (1 - cos(pi (t - t_on) / (t_peak - t_on)))`` on the rise
-    [t_on, t_peak], ``s = cos(pi/2 (t - t_peak) / (t_off - t_peak))`` on the relaxation [t_peak, t_off] and
-    ``s = 0`` elsewhere in the period (times modulo ``T``). The relaxation ends with a finite slope (a quarter
-    cosine, not a raised cosine whose slow quadratic tail would carry active tension into early filling): the
-    mitral valve opens during the last part of it, and alpha is zero a few milliseconds later.
+    ``alpha_c(t) = peak_c * s_c(t)`` with ``s_c = 0.5 (1 - cos(pi (t - t_on) / (t_peak - t_on)))`` on the rise
+    [t_on, t_peak], ``s_c = cos(pi/2 (t - t_peak) / (t_off_c - t_peak))`` on the relaxation [t_peak, t_off_c] and
+    ``s_c = 0`` elsewhere in the period (times modulo ``T``). The relaxation ends with a finite slope (a quarter
+    cosine, not a raised cosine whose slow quadratic tail would carry active tension into early filling).
+
+    ``t_off`` is one time for both ventricles (the shape of the calibrations stored before per-ventricle ends
+    existed) or ``{"LV": s, "RV": s}``: each ventricle's relaxation then ends at its own time (SPEC 6: alpha is
+    separate for LV and RV), the onset and the peak staying common. A dict with equal entries is the one-time
+    shape.
 
     Attributes
     ----------
     peak : ``{"LV": kPa, "RV": kPa}``.
-    t_on, t_peak, t_off : s, ``0 <= t_on < t_peak < t_off <= T``.
+    t_on, t_peak : s, ``0 <= t_on < t_peak``.
+    t_off : s, or ``{"LV": s, "RV": s}``; every end ``t_peak < t_off_c <= T``.
     T : period (s).
     """
 
     peak: dict
     t_on: float = 0.2
     t_peak: float = 0.38
-    t_off: float = 0.6
+    t_off: float | dict = 0.6
     T: float = 1.0
 
     def __post_init__(self):
-        if not (0.0 <= self.t_on < self.t_peak < self.t_off <= self.T):
-            raise ConfigError(
-                f"systolic twitch needs 0 <= t_on < t_peak < t_off <= T (got {self.t_on}, {self.t_peak}, "
-                f"{self.t_off}, {self.T})"
-            )
+        ends = self.t_off.values() if isinstance(self.t_off, dict) else [self.t_off]
+        for t_off in ends:
+            if not (0.0 <= self.t_on < self.t_peak < t_off <= self.T):
+                raise ConfigError(
+                    f"systolic twitch needs 0 <= t_on < t_peak < t_off <= T (got {self.t_on}, {self.t_peak}, "
+                    f"{t_off}, {self.T})"
+                )
+        if isinstance(self.t_off, dict):
+            missing = sorted(set(self.peak) - set(self.t_off))
+            if missing:
+                raise ConfigError(f"systolic twitch: per-ventricle t_off has no entry for {', '.join(missing)}")
         for name, v in self.peak.items():
             if not (np.isfinite(v) and v >= 0.0):
                 raise ConfigError(f"systolic twitch: peak_{name} must be finite and >= 0 kPa, got {v!r}")
 
-    def shape(self, t):
-        """The normalised shape s(t) in [0, 1] (1 at ``t_peak``)."""
+    @property
+    def per_ventricle(self) -> bool:
+        """Whether the relaxation ends differ between the ventricles."""
+        return isinstance(self.t_off, dict) and len(set(self.t_off.values())) > 1
+
+    def end(self, ventricle: str | None = None) -> float:
+        """The end of the relaxation of ``ventricle`` (s); ``None`` only for one common ``t_off``."""
+        if not isinstance(self.t_off, dict):
+            return float(self.t_off)
+        if ventricle is None:
+            if len(set(self.t_off.values())) == 1:
+                return float(next(iter(self.t_off.values())))
+            raise ConfigError("systolic twitch with per-ventricle t_off: name the ventricle ('LV' or 'RV')")
+        return float(self.t_off[ventricle])
+
+    def ends(self) -> dict:
+        """``{ventricle: t_off}`` for every ventricle of ``peak``."""
+        return {c: self.end(c) for c in self.peak}
+
+    def shape(self, t, ventricle: str | None = None):
+        """The normalised shape s_c(t) in [0, 1] (1 at ``t_peak``)."""
+        t_off = self.end(ventricle)
         tm = np.mod(np.asarray(t, dtype=float), self.T)
         rise = (tm >= self.t_on) & (tm < self.t_peak)
-        fall = (tm >= self.t_peak) & (tm < self.t_off)
+        fall = (tm >= self.t_peak) & (tm < t_off)
         s = np.zeros_like(tm)
         s[rise] = 0.5 * (1.0 - np.cos(np.pi * (tm[rise] - self.t_on) / (self.t_peak - self.t_on)))
-        s[fall] = np.cos(0.5 * np.pi * (tm[fall] - self.t_peak) / (self.t_off - self.t_peak))
+        s[fall] = np.cos(0.5 * np.pi * (tm[fall] - self.t_peak) / (t_off - self.t_peak))
         return s
 
-    def value(self, t: float) -> float:
-        """s(t) at one time (the scalar path of :meth:`shape`, for time stepping)."""
+    def value(self, t: float, ventricle: str | None = None) -> float:
+        """s_c(t) at one time (the scalar path of :meth:`shape`, for time stepping)."""
+        t_off = self.end(ventricle)
         tm = float(t) % self.T
         if self.t_on <= tm < self.t_peak:
             return 0.5 * (1.0 - math.cos(math.pi * (tm - self.t_on) / (self.t_peak - self.t_on)))
-        if self.t_peak <= tm < self.t_off:
-            return math.cos(0.5 * math.pi * (tm - self.t_peak) / (self.t_off - self.t_peak))
+        if self.t_peak <= tm < t_off:
+            return math.cos(0.5 * math.pi * (tm - self.t_peak) / (t_off - self.t_peak))
         return 0.0
 
     def __call__(self, t, ventricle: str):
         """alpha of ``ventricle`` [kPa] at ``t`` (a scalar or an array)."""
         if np.ndim(t) == 0:
-            return self.peak[ventricle] * self.value(t)
-        return self.peak[ventricle] * self.shape(t)
+            return self.peak[ventricle] * self.value(t, ventricle)
+        return self.peak[ventricle] * self.shape(t, ventricle)
 
     def table(self, dt: float = 1e-3, source: str = "systolic twitch") -> ActivationTable:
-        """The shape sampled every ``dt`` on [0, T] with the breakpoints included (linear interpolation between
-        samples keeps it exactly zero outside [t_on, t_off])."""
+        """The shape sampled every ``dt`` on [0, T] with the breakpoints included (every ventricle's ``t_off``:
+        linear interpolation between samples keeps each exactly zero outside [t_on, t_off_c])."""
         n = int(round(self.T / dt))
-        t = np.union1d(np.linspace(0.0, self.T, n + 1), [self.t_on, self.t_peak, self.t_off])
-        s = self.shape(t)
-        return ActivationTable(t, {c: p * s for c, p in self.peak.items()}, self.T, source)
+        grid = np.linspace(0.0, self.T, n + 1)
+        breaks = np.array([self.t_on, self.t_peak, *self.ends().values()])
+        # a breakpoint on the grid (up to rounding) replaces its grid point: no two times closer than 1e-9 s
+        near = np.abs(grid[:, None] - breaks[None, :]).min(axis=1) < 1e-9
+        t = np.union1d(grid[~near], breaks)
+        return ActivationTable(t, {c: p * self.shape(t, c) for c, p in self.peak.items()}, self.T, source)

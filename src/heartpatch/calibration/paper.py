@@ -5,9 +5,17 @@ Method (the record ``calibration.json`` repeats it):
 1. Passive (SPEC 8): the Klotz fit (:mod:`heartpatch.calibration.passive`) through the paper's LV EDV
    (SV / EF = 214.2 mL) at an end-diastolic pressure of 12 mmHg (the paper gives none: the upper end of the normal
    range, for a dilated post-MI ventricle), the RV through 160 mL at 5 mmHg (a normal adult RV).
-2. Activation: :class:`heartpatch.activation.SystolicTwitch`, exactly zero from ``t_off`` to the next onset, so
-   filling is passive by construction; its onset is the circulation's end of diastole ``t_ed`` (SPEC 7), its
-   timing fixed, its two peaks unknowns.
+2. Activation: :class:`heartpatch.activation.SystolicTwitch`, exactly zero from ``t_off`` to the next onset
+   (SPEC 8: "alpha is zero outside systole"); its onset is the circulation's end of diastole ``t_ed`` (SPEC 7),
+   its timing fixed (``t_off`` one time, or one per ventricle through ``twitch``), its two peaks unknowns. The
+   record checks the filling criterion (alpha below 1 % of its peak whenever the inflow valve is open, last
+   cycle) on every 3D beat, with its isovolumic bound: a quasi-static ventricle's inflow valve opens when its
+   isovolumic pressure ``p_es + k alpha`` falls to the atrial pressure, at ``alpha = (p_at - p_es) / k``
+   whatever the relaxation's timing (:func:`~heartpatch.calibration.pvsurrogate.alpha_during_filling`). On the
+   coarse heart that bound is ~4 % (LV) and ~17 % (RV) of the peak: the atria (SPEC 7) hold 5-6 mmHg at the
+   opening while the passive ventricles at their end-systolic volumes hold ~1 and ~0 mmHg, so no choice of
+   ``t_off`` (per ventricle or not) makes alpha vanish before the valve opens; alpha is exactly zero from
+   ``t_off`` on, a few ms after the opening.
 3. Circulation: the systemic arterial resistance and compliance (afterload), the blood volume (the initial
    systemic venous pressure of a run from the unloaded heart, which sets the filling pressure) and the pulmonary
    arterial resistance (the RV's afterload: with the SPEC 7 value the RV peak exceeds 35 mmHg) are unknowns.
@@ -40,6 +48,7 @@ from heartpatch.activation import SystolicTwitch
 from heartpatch.calibration.klotz import EDPoint
 from heartpatch.calibration.passive import PassiveFitOptions, PassiveTargets, _console, run_passive_calibration
 from heartpatch.calibration.pvsurrogate import (
+    FILLING_ALPHA_THRESHOLD,
     METRIC_NAMES,
     UNKNOWNS,
     Design,
@@ -282,6 +291,14 @@ def _record(cfg, targets, passive, passive_dir, design, entry, k_best, history, 
         },
         "alpha_during_filling": {
             "definition": "filling = inflow valve open (mitral / tricuspid flow > 0) over the last cycle of the 3D run",
+            "criterion": f"alpha < {FILLING_ALPHA_THRESHOLD:g} x its peak whenever the inflow valve is open",
+            "criterion_met": bool(all(filling[c]["criterion_met"] for c in ("LV", "RV"))),
+            "isovolumic_bound": (
+                "alpha at which a quasi-static ventricle's inflow valve opens whatever the relaxation's timing: "
+                "(p_at - p_es) / k with p = p_es + k alpha measured on the last two isovolumic samples before the "
+                "opening; above the threshold, no t_off meets the criterion at this end-systolic volume and atrial "
+                "pressure"
+            ),
             **filling,
         },
         "design": dict(design.theta),
@@ -289,7 +306,10 @@ def _record(cfg, targets, passive, passive_dir, design, entry, k_best, history, 
             "kind": "SystolicTwitch",
             "t_on_s": design.twitch.t_on,
             "t_peak_s": design.twitch.t_peak,
-            "t_off_s": design.twitch.t_off,
+            "t_off_s": design.twitch.t_off if not isinstance(design.twitch.t_off, dict) else design.twitch.ends(),
+            "t_off_rule": "one t_off for both ventricles"
+            if not design.twitch.per_ventricle
+            else "per-ventricle t_off (given to the calibration)",
             "T_s": design.twitch.T,
             "peak_kpa": design.activation().peak,
         },

@@ -45,6 +45,7 @@ from heartpatch.circulation import (
 )
 from heartpatch.errors import SolverError
 from heartpatch.metrics import cycle_metrics
+from heartpatch.units import MMHG_TO_KPA
 
 PAPER_HEALTHY = {"sv_ml": 66.82, "ef": 0.3119, "p_peak_mmhg": 126.2, "sw_j": 0.8948}
 """The paper's healthy LV (its Table 3; SPEC 8 and 10): SV [mL], EF [-], peak systolic pressure [mmHg], SW [J]."""
@@ -218,10 +219,9 @@ class SurrogateHeart(SysPulModel):
         self._coupled = SysPulModel(params, self.valve, ventricles="coupled")
 
     def _law(self, x, t):
-        s = self.twitch.value(t)
         p, dp = np.empty(2), np.empty(2)
         for i, (c, k) in enumerate((("LV", V_V_L), ("RV", V_V_R))):
-            law, V, a = self.laws[c], float(x[k]), self.twitch.peak[c] * s
+            law, V, a = self.laws[c], float(x[k]), self.twitch(t, c)
             e = law.A * math.exp(law.B * (V - law.V0))
             p[i] = e - law.A + a * (law.a + law.b * (V - law.Vm))
             dp[i] = law.B * e + a * law.b
@@ -456,35 +456,76 @@ def solve_surrogate(
     }
 
 
+FILLING_ALPHA_THRESHOLD = 0.01
+"""The filling criterion of the paper calibration (SPEC 8 "alpha is zero outside systole"; validity issue 14):
+alpha below this fraction of its peak whenever the inflow valve is open."""
+
+
 def alpha_during_filling(traces: dict, sl: slice, twitch: SystolicTwitch | None = None) -> dict:
     """Active tension during diastolic filling of each ventricle over the cycle ``sl`` of a run's traces.
 
     Filling is the inflow valve open (mitral / tricuspid flow > 0). Reports the largest alpha there relative to
     the ventricle's peak over the cycle, alpha at the cycle's start (t mod T = 0, late filling), the share of the
-    filling time with alpha exactly 0, and (with ``twitch``) the time from the inflow valve's opening to the end
-    of the twitch.
+    filling time with alpha exactly 0, the criterion (``max_alpha_over_peak`` below
+    :data:`FILLING_ALPHA_THRESHOLD`), alpha at the first open sample, and (with ``twitch``) the time from the
+    inflow valve's opening to the end of that ventricle's twitch.
+
+    With the pressures (``p_LV``, ``p_at_l``, ...) it also reports ``isovolumic_bound``: a quasi-static ventricle
+    at its end-systolic volume has ``p = p_es + k alpha`` (both valves closed), measured from the last two closed
+    samples before the opening; its inflow valve opens when p falls to the atrial pressure, i.e. at
+    ``alpha = (p_at - p_es) / k``, whatever the shape or timing of alpha's decay (a continuous alpha can reach 0
+    only after that). ``alpha_over_peak`` of that bound above the threshold means that no timing of the
+    relaxation meets the criterion at this beat's end-systolic volume and atrial pressure.
     """
     t = np.asarray(traces["t"])[sl]
     out = {}
-    for c, q in (("LV", "q_mv"), ("RV", "q_tv")):
+    for c, q, q_out, p_at in (("LV", "q_mv", "q_av", "p_at_l"), ("RV", "q_tv", "q_pv", "p_at_r")):
         a = np.asarray(traces[f"alpha_{c}"])[sl]
         filling = np.asarray(traces[q])[sl] > 0.0
         peak = float(a.max()) if a.size else 0.0
         dt = np.gradient(t)
+        worst = float(a[filling].max() / peak) if filling.any() and peak > 0 else 0.0
         rec = {
-            "max_alpha_over_peak": float(a[filling].max() / peak) if filling.any() and peak > 0 else 0.0,
+            "max_alpha_over_peak": worst,
             "filling_time_s": float(dt[filling].sum()),
             "filling_time_with_alpha_zero_share": float(dt[filling & (a <= 0.0)].sum() / dt[filling].sum())
             if filling.any()
             else 1.0,
-            "filling_time_with_alpha_above_1pct_s": float(dt[filling & (a > 0.01 * peak)].sum()),
+            "filling_time_with_alpha_above_1pct_s": float(dt[filling & (a > FILLING_ALPHA_THRESHOLD * peak)].sum()),
             "alpha_at_cycle_start_kpa": float(a[0]),
             "peak_kpa": peak,
+            "criterion": f"max alpha / peak < {FILLING_ALPHA_THRESHOLD} while the inflow valve is open",
+            "criterion_met": bool(worst < FILLING_ALPHA_THRESHOLD),
         }
-        opens = np.flatnonzero(filling[1:] & ~filling[:-1])
-        if twitch is not None and opens.size:
-            t_open = float(np.mod(t[opens[0] + 1], twitch.T))
-            rec["inflow_valve_opens_s"] = t_open
-            rec["twitch_ends_after_opening_s"] = float(twitch.t_off - t_open)
+        opens = np.flatnonzero(filling[1:] & ~filling[:-1]) + 1
+        if opens.size:
+            i = int(opens[0])
+            rec["alpha_over_peak_at_opening"] = float(a[i] / peak) if peak > 0 else 0.0
+            if twitch is not None:
+                rec["inflow_valve_opens_s"] = float(np.mod(t[i], twitch.T))
+                rec["twitch_ends_after_opening_s"] = float(twitch.end(c) - rec["inflow_valve_opens_s"])
+            keys = (f"p_{c}", p_at, q_out)
+            if i >= 2 and all(k in traces for k in keys):
+                rec["isovolumic_bound"] = _isovolumic_bound(
+                    *(np.asarray(traces[k])[sl] for k in keys), a, filling, i, peak
+                )
         out[c] = rec
     return out
+
+
+def _isovolumic_bound(p, p_at, q_out, a, filling, i: int, peak: float) -> dict | None:
+    """alpha at which the inflow valve of a quasi-static ventricle must open (:func:`alpha_during_filling`), from
+    the two samples before the opening sample ``i`` (pressures in kPa)."""
+    j, k = i - 2, i - 1
+    if filling[j] or filling[k] or q_out[j] > 0.0 or q_out[k] > 0.0 or a[j] == a[k] or peak <= 0:
+        return None  # not two isovolumic samples with different alpha before the opening
+    gain = float((p[k] - p[j]) / (a[k] - a[j]))
+    p_es = float(p[k] - gain * a[k])
+    alpha_open = (float(p_at[k]) - p_es) / gain
+    return {
+        "pressure_per_kpa_alpha_mmhg": gain / MMHG_TO_KPA,
+        "p_at_zero_alpha_mmhg": p_es / MMHG_TO_KPA,
+        "p_atrium_mmhg": float(p_at[k]) / MMHG_TO_KPA,
+        "alpha_over_peak": alpha_open / peak,
+        "timing_can_meet_criterion": bool(alpha_open / peak < FILLING_ALPHA_THRESHOLD),
+    }
