@@ -22,7 +22,7 @@ import numpy as np
 from _common import commit, machine, write
 
 from heartpatch.activation import ActivationTable
-from heartpatch.calibration.pvsurrogate import alpha_during_filling
+from heartpatch.calibration.pvsurrogate import FILLING_ALPHA_THRESHOLD, alpha_during_filling
 from heartpatch.rundir import RunDirectory
 
 
@@ -38,7 +38,8 @@ def filling(run_dir: Path, T: float) -> dict:
         a = table.alpha[c]
         after = np.flatnonzero((np.arange(a.size) > np.argmax(a)) & (a == 0.0))
         f["t_off_s"] = float(table.t[after[0]]) if after.size else None
-        i = np.flatnonzero(np.asarray(traces["q_mv" if c == "LV" else "q_tv"])[sl] > 0.0)
+        open_ = np.asarray(traces["q_mv" if c == "LV" else "q_tv"])[sl] > 0.0
+        i = np.flatnonzero(open_[1:] & ~open_[:-1]) + 1
         f["inflow_valve_opens_s"] = float(np.mod(t[sl][i[0]], T)) if i.size else None
     return rec
 
@@ -87,7 +88,14 @@ def main() -> None:
         )
     probes = {str(p): filling(p, rec["T_s"]) for p in args.probe}
     data = {"machine": machine(), "commit": commit(), "record": str(args.directory), "designs": rows, "probes": probes}
-    data.update({k: rec[k] for k in ("targets", "achieved", "alpha_during_filling", "design", "seconds")})
+    data.update({k: rec[k] for k in ("targets", "achieved", "design", "seconds")})
+    stored = rows[int(rec["achieved"]["design_run"].split("_")[1])]["filling"]
+    data["alpha_during_filling"] = {
+        "criterion": f"alpha < {FILLING_ALPHA_THRESHOLD:g} x its peak whenever the inflow valve is open (last cycle)",
+        "criterion_met": all(stored[c]["criterion_met"] for c in ("LV", "RV")),
+        "source": "recomputed from the stored design's run traces",
+        **stored,
+    }
     t = rec["targets"]
     md = [
         "# Calibration to the paper's healthy heart (`heartpatch calibrate paper`)",
@@ -131,6 +139,8 @@ def main() -> None:
         "|" + "---|" * 14,
         *(_filling_row(f"design_{r['design']}", r["filling"]) for r in rows),
         *(_filling_row(f"probe {Path(p).name}", f) for p, f in probes.items()),
+        "",
+        f"filling criterion of the stored design met: {data['alpha_during_filling']['criterion_met']}",
         "",
     ]
     write(args.name, data, "\n".join(md))
