@@ -168,6 +168,9 @@ def run_paper_calibration(
     earlier one), ``design_<k>/`` (each 3D run with its table; with ``warm``, each after the first starts from the
     previous one's periodic state with the new blood volume, :func:`warm_start`), and the calibration files ``calibration.json``,
     ``activation.csv``, ``material.toml`` and ``healthy.toml`` (the case of the calibrated heart).
+
+    ``twitch`` sets the activation's timing (its peaks are unknowns): by default one ``t_off`` for both ventricles,
+    the shape of the stored calibrations; a per-ventricle ``t_off`` dict is written to the table and the record.
     """
     t_start = time.perf_counter()
     targets = targets or PaperTargets()
