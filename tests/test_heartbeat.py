@@ -144,6 +144,30 @@ def test_dynamic_mode_reduces_to_quasistatic_and_inertia_is_small(tmp_path):
     assert np.abs(runs["heart"].mechanics.dynamics.v_n.x.array).max() > 0
 
 
+def test_dynamic_runs_are_not_moved_between_cycles(tmp_path, monkeypatch):
+    """The defect-corrected restart replaces the 0D state but not the wall's velocity: quasi-static only (in dynamic
+    mode the next cycle failed at its first step, benchmarks/results/dynamics_coarse.md). Three non-periodic cycles
+    of each mode, with the cycle itself stubbed out: only the quasi-static heartbeat asks for the correction."""
+    calls = {}
+    for name, dyn in (("static", None), ("dynamic", GeneralizedAlpha(rho=1.055e-6, rho_inf=0.8))):
+        _, hb = make_heartbeat(dynamics=dyn, cache=tmp_path)
+        calls[name] = 0
+
+        def cycle(progress=None, hb=hb):
+            hb._cycle_start_state = hb._cycle_end_state = hb.x.copy()
+            hb.result.cycle_start_index.append(0)
+            hb.result.periodicity_errors.append(1.0)
+
+        def correct(history=(), move_ventricles=True, name=name):
+            calls[name] += 1
+            return {}
+
+        monkeypatch.setattr(hb, "run_cycle", cycle)
+        monkeypatch.setattr(hb, "correct_circulation", correct)
+        hb.run(max_cycles=3, prefit=False, accelerate=True)
+    assert calls == {"static": 2, "dynamic": 0}
+
+
 def test_time_stepping_validation():
     with pytest.raises(ConfigError, match="dt_min <= dt_active <= dt_passive"):
         TimeStepping(dt_active=0.05, dt_passive=0.01)

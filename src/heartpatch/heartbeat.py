@@ -578,6 +578,9 @@ class CoupledHeartbeat:
         - ``accelerate``: after each cycle that is not periodic, :meth:`correct_circulation` starts the next one
           from the fixed point of the defect-corrected surrogate, with secants from the earlier cycles of this
           run (except a first cycle from rest, far from the periodic state and not in the linear range).
+          Quasi-static only, like the prefit: the correction replaces the 0D state but not the wall's velocity
+          and acceleration, and in dynamic mode the next cycle then failed at its first step (coarse calibrated
+          heart, benchmarks/results/dynamics_coarse.md: healthy after cycle 4, surface after cycle 3).
 
         Calibrated coarse heart (benchmarks/heartbeat.py): periodic to 1e-3 in 3 beats with both, 4 without the
         prefit, more than 7 with neither; the default heart (P2) in 3 with both.
@@ -597,7 +600,7 @@ class CoupledHeartbeat:
             cb = None if progress is None else (lambda t, ph, k=k: progress(k, t, ph))
             self.run_cycle(cb)
             periodic = k + 1 >= min_cycles and self.result.periodicity_errors[-1] < tol
-            if not periodic and accelerate and k + 1 < max_cycles:
+            if not periodic and accelerate and self.mech.dynamics is None and k + 1 < max_cycles:
                 self.result.acceleration = self.correct_circulation(history=history, move_ventricles=True)
             if not (from_rest and k == 0):
                 history.append((self._cycle_start_state, self._cycle_end_state))

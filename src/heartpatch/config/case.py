@@ -288,8 +288,8 @@ class HeartbeatConfig(Section):
     )
     accelerate: bool = Field(
         True,
-        description="after each cycle that is not periodic, start the next from the fixed point of the "
-        "defect-corrected 0D surrogate (quasi-Newton on the cycle map)",
+        description="quasi-static runs: after each cycle that is not periodic, start the next from the fixed point "
+        "of the defect-corrected 0D surrogate (quasi-Newton on the cycle map)",
     )
     output_times: list[float] = Field(
         default_factory=lambda: [0.0, 0.2, 0.3, 0.4, 0.6],
