@@ -24,6 +24,13 @@ EVERY_STEPS = 25
 INTERVAL_SECONDS = 10.0
 
 
+def rank_console(comm):
+    """The rich console of a long command: on stderr, quiet on MPI ranks other than 0 of ``comm``."""
+    from rich.console import Console
+
+    return Console(stderr=True, quiet=comm.rank != 0)
+
+
 def wants_plain(console) -> bool:
     """Whether ``console`` (a rich Console) should get plain progress lines: its stream is not a terminal.
 

@@ -42,15 +42,9 @@ from heartpatch.mechanics import GeneralizedAlpha
 from heartpatch.metrics import cycle_metrics as _cycle_metrics
 from heartpatch.metrics import uncertainty_record
 from heartpatch.output import FieldWriter, atomic_write_json, provenance, save_figure, write_snapshot_vtu
-from heartpatch.progress import PlainProgress
+from heartpatch.progress import PlainProgress, rank_console
 from heartpatch.rundir import RunDirectory
 from heartpatch.units import KPA_TO_MMHG, ML_TO_MM3, MM3_TO_ML, MMHG_TO_KPA
-
-
-def _console(comm):
-    from rich.console import Console
-
-    return Console(stderr=True, quiet=comm.rank != 0)
 
 
 def plot_pv_curves(result, path: Path) -> Path:
@@ -82,7 +76,7 @@ def run_inflation(cfg: CaseConfig, out: str | Path, comm=MPI.COMM_WORLD) -> dict
     if comm.rank == 0:
         out.mkdir(parents=True, exist_ok=True)
     comm.barrier()
-    console = _console(comm)
+    console = rank_console(comm)
     t0 = time.perf_counter()
     with console.status("building heart: mesh, fibers, material"):
         heart = build_heart(cfg, comm, active=False)
@@ -301,7 +295,7 @@ def prepare_run(
     if comm.rank == 0:
         rd.create()
     comm.barrier()
-    console = _console(comm)
+    console = rank_console(comm)
     hbc = cfg.heartbeat
     t0 = time.perf_counter()
     dynamics = GeneralizedAlpha(rho=hbc.rho, rho_inf=hbc.rho_inf) if hbc.mode == "dynamic" else None

@@ -34,7 +34,7 @@ from mpi4py import MPI
 
 from heartpatch.activation import ActivationTable
 from heartpatch.calibration.figures import plot_activation_fit
-from heartpatch.calibration.passive import _console, reference_volumes
+from heartpatch.calibration.passive import reference_volumes
 from heartpatch.calibration.store import toml_dumps, write_initial_state
 from heartpatch.circulation import IDX, V_V_L, V_V_R, integrate
 from heartpatch.config import CaseConfig, with_overrides
@@ -42,6 +42,7 @@ from heartpatch.errors import ConfigError, SolverError
 from heartpatch.heart import build_circulation, build_heart, circulation_parameters
 from heartpatch.inflation import continuation, inflate
 from heartpatch.output import atomic_write_json, atomic_write_text, provenance
+from heartpatch.progress import rank_console
 from heartpatch.rundir import RunDirectory
 from heartpatch.run import run_case
 from heartpatch.units import KPA_TO_MMHG, ML_TO_MM3, MM3_TO_ML, MMHG_TO_KPA
@@ -417,7 +418,7 @@ def run_activation_calibration(
     out = Path(out)
     if comm.rank == 0:
         out.mkdir(parents=True, exist_ok=True)
-    console = _console(comm)
+    console = rank_console(comm)
     with console.status("building heart: mesh, fibers, material"):
         heart = build_heart(cfg, comm, active=True)
     mech = heart.mechanics

@@ -38,7 +38,7 @@ from mpi4py import MPI
 
 from heartpatch.activation import SystolicTwitch
 from heartpatch.calibration.klotz import EDPoint
-from heartpatch.calibration.passive import PassiveFitOptions, PassiveTargets, _console, run_passive_calibration
+from heartpatch.calibration.passive import PassiveFitOptions, PassiveTargets, run_passive_calibration
 from heartpatch.calibration.pvsurrogate import (
     METRIC_NAMES,
     UNKNOWNS,
@@ -51,12 +51,13 @@ from heartpatch.calibration.pvsurrogate import (
     solve_surrogate,
     surrogate_beat,
 )
-from heartpatch.calibration.store import toml_dumps
+from heartpatch.calibration.store import write_calibration_files
 from heartpatch.circulation import P_VEN_SYS, SysPulModel, ValveLaw
 from heartpatch.config import CaseConfig, with_overrides
 from heartpatch.errors import ConfigError
 from heartpatch.heart import circulation_parameters
-from heartpatch.output import atomic_file, atomic_write_json, atomic_write_text
+from heartpatch.output import atomic_file, atomic_write_json
+from heartpatch.progress import rank_console
 from heartpatch.rundir import RunDirectory
 from heartpatch.run import run_case
 from heartpatch.units import ML_TO_MM3, MMHG_TO_KPA
@@ -163,7 +164,7 @@ def run_paper_calibration(
     t_start = time.perf_counter()
     targets = targets or PaperTargets()
     out = Path(out)
-    console = _console(comm)
+    console = rank_console(comm)
     if comm.rank == 0:
         out.mkdir(parents=True, exist_ok=True)
     cfg = cfg.model_copy(update={"infarct": None, "patch": None})
@@ -315,20 +316,13 @@ def _write_calibration(out: Path, run_dir: Path, cfg: CaseConfig, design: Design
     record = {**record, "mesh_hash": metrics.get("provenance", {}).get("mesh_hash")}
     for key in ("heartpatch_version", "dolfinx_version"):
         record[key] = metrics.get("provenance", {}).get(key)
-    atomic_write_json(out / "calibration.json", record)
-    header = "healthy heart calibrated to the paper's healthy heart (heartpatch calibrate paper); see calibration.json"
-    atomic_write_text(out / "material.toml", toml_dumps({"material": passive["material"]}, header=header))
-    atomic_write_text(
-        out / "healthy.toml",
-        toml_dumps(
-            {
-                "name": "healthy",
-                "geometry": {"kind": cfg.geometry.kind, "resolution": cfg.geometry.resolution},
-                "numerics": {"degree": cfg.numerics.degree},
-                "material": passive["material"],
-                "circulation": {"parameters": design.circulation_overrides()},
-                "activation": {"table": "activation.csv"},
-            },
-            header=header,
-        ),
+    write_calibration_files(
+        out,
+        record,
+        passive["material"],
+        {"kind": cfg.geometry.kind, "resolution": cfg.geometry.resolution},
+        cfg.numerics.degree,
+        design.circulation_overrides(),
+        header="healthy heart calibrated to the paper's healthy heart (heartpatch calibrate paper); "
+        "see calibration.json",
     )

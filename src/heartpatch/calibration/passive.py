@@ -48,6 +48,7 @@ from heartpatch.errors import ConfigError, SolverError
 from heartpatch.heart import HeartModel, build_heart
 from heartpatch.inflation import continuation, inflate_to_volume, restore_state, save_state
 from heartpatch.output import atomic_write_json, atomic_write_text, provenance
+from heartpatch.progress import rank_console
 from heartpatch.units import KPA_TO_MMHG, ML_TO_MM3, MM3_TO_ML, MMHG_TO_KPA
 
 
@@ -408,12 +409,6 @@ def fit_passive(
     )
 
 
-def _console(comm):
-    from rich.console import Console
-
-    return Console(stderr=True, quiet=comm.rank != 0)
-
-
 def run_passive_calibration(
     cfg: CaseConfig,
     targets: PassiveTargets,
@@ -425,7 +420,7 @@ def run_passive_calibration(
     """Fit the Klotz multipliers of ``cfg``'s heart; write ``material.toml``, ``passive.json``, ``klotz_fit.csv``
     and ``klotz_fit.png`` in ``out``; return the JSON record."""
     out = Path(out)
-    console = _console(comm)
+    console = rank_console(comm)
     with console.status("building heart: mesh, fibers, material"):
         # the healthy heart of the case: the fit ignores its [infarct] and [patch]
         healthy = cfg.model_copy(update={"infarct": None, "patch": None})

@@ -186,24 +186,44 @@ def store_calibration(
         "geometry": geo,
         "numerics": prov["config"]["numerics"],
     }
-    atomic_write_json(dest / "calibration.json", record)
-    header = "default healthy calibration; see calibration.json"
-    atomic_write_text(dest / "material.toml", toml_dumps({"material": passive["material"]}, header=header))
-    atomic_write_text(
-        dest / "healthy.toml",
-        toml_dumps(
-            {
-                "name": "healthy",
-                "geometry": {"kind": geo["kind"], "resolution": geo["resolution"]},
-                "numerics": {"degree": prov["config"]["numerics"]["degree"]},
-                "material": passive["material"],
-                "circulation": {"parameters": record["circulation_initial_pressures_kpa"]},
-                "activation": {"table": "activation.csv"},
-            },
-            header="the stored default healthy heart (SPEC 8); see calibration.json",
-        ),
+    write_calibration_files(
+        dest,
+        record,
+        passive["material"],
+        {"kind": geo["kind"], "resolution": geo["resolution"]},
+        prov["config"]["numerics"]["degree"],
+        record["circulation_initial_pressures_kpa"],
+        header="default healthy calibration; see calibration.json",
+        case_header="the stored default healthy heart (SPEC 8); see calibration.json",
     )
     return dest
+
+
+def write_calibration_files(
+    dest: Path,
+    record: dict,
+    material: dict,
+    geometry: dict,
+    degree: int,
+    circulation: dict,
+    header: str,
+    case_header: str | None = None,
+) -> None:
+    """The record and the case files of a calibration directory (module docstring): ``calibration.json``,
+    ``material.toml`` (the ``[material]`` overrides, under ``header``) and ``healthy.toml`` (a case using them,
+    under ``case_header``, default ``header``) with ``geometry``'s kind and resolution, the displacement
+    ``degree``, the ``[circulation.parameters]`` and the ``activation.csv`` next to it."""
+    atomic_write_json(dest / "calibration.json", record)
+    atomic_write_text(dest / "material.toml", toml_dumps({"material": material}, header=header))
+    case = {
+        "name": "healthy",
+        "geometry": geometry,
+        "numerics": {"degree": degree},
+        "material": material,
+        "circulation": {"parameters": circulation},
+        "activation": {"table": "activation.csv"},
+    }
+    atomic_write_text(dest / "healthy.toml", toml_dumps(case, header=header if case_header is None else case_header))
 
 
 def _toml_value(v) -> str:
