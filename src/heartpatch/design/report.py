@@ -9,23 +9,16 @@ configuration.
 
 from __future__ import annotations
 
-import datetime as _dt
-import html
 from pathlib import Path
 
-import heartpatch
 from heartpatch.design.figures import loo_parity, pareto_plot, response_curves, response_surface, sobol_bars
 from heartpatch.design.sensitivity import most_influential
 from heartpatch.output import atomic_write_text
-from heartpatch.report.html import _CSS
+from heartpatch.report.html import _e, _img, page_start
 from heartpatch.report.uncertainty import MESH_NOT_ESTIMATED, MESH_UNCERTAINTY_FILE, read_mesh_uncertainty
 
 REPORT_HTML = "design_report.html"
 FIGURES = "design_figures"
-
-
-def _e(x) -> str:
-    return html.escape(str(x))
 
 
 def _g(x, digits: int = 4) -> str:
@@ -40,14 +33,6 @@ def _pm(y, u) -> str:
     if y is None:
         return "-"
     return f'{_g(y)}<br><span class="small">± {"?" if u is None else _g(u, 2)}</span>'
-
-
-def _img(path: Path | None, out: Path, caption: str = "") -> str:
-    if path is None:
-        return ""
-    rel = path.relative_to(out).as_posix()
-    cap = f'<figcaption class="small">{_e(caption)}</figcaption>'
-    return f'<figure><img src="{_e(rel)}" alt="{_e(caption)}">{cap}</figure>'
 
 
 def _table(head: list[str], rows: list[list[str]], left: int = 1) -> str:
@@ -228,14 +213,8 @@ def build_design_report(out: str | Path, design, hist, sur, res: dict) -> Path:
     stop = {"tolerance": "the tolerance was reached", "budget": "the run budget was spent"}.get(res["stop"], "-")
     s = design.sampling
     parts = [
-        f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{_e(design.name)} design</title>"
-        f"<style>{_CSS}</style></head><body>",
-        f"<h1>{_e(design.title or design.name)}</h1>",
-        f"<p>Design <b>{_e(design.name)}</b> ({_e(design.source)})"
-        + (f", preset <b>{_e(design.preset)}</b>" if design.preset else "")
-        + f"; heartpatch {_e(heartpatch.__version__)}; report built "
-        f"{_dt.datetime.now().isoformat(timespec='seconds')}.<br>"
-        f"{pts['initial']} initial ({_e(s.method)}) + {pts['adaptive']} adaptive points, {pts['verify']} "
+        page_start("Design", design)
+        + f"{pts['initial']} initial ({_e(s.method)}) + {pts['adaptive']} adaptive points, {pts['verify']} "
         f"verification and {pts['check']} check run(s), {res['failed']} failed; the loop stopped because {stop} "
         f"(tolerance: LOO RMSE / range &le; {s.tolerance:g}, budget {s.budget} points).</p>",
         f"<p>{_e(design.description)}</p>" if design.description else "",

@@ -73,6 +73,21 @@ def _e(x) -> str:
     return html.escape(str(x))
 
 
+def page_start(kind: str, spec) -> str:
+    """The start of a report page for ``spec`` (a study or a design: its name, title, source and preset): the
+    head with the style, the heading and the first paragraph up to its first line break, "Study <b>name</b>
+    (source), preset ...; heartpatch version; report built <now>.<br>"; the caller continues the paragraph."""
+    return (
+        f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{_e(spec.name)} {kind.lower()}</title>"
+        f"<style>{_CSS}</style></head><body>\n"
+        f"<h1>{_e(spec.title or spec.name)}</h1>\n"
+        f"<p>{kind} <b>{_e(spec.name)}</b> ({_e(spec.source)})"
+        + (f", preset <b>{_e(spec.preset)}</b>" if spec.preset else "")
+        + f"; heartpatch {_e(heartpatch.__version__)}; report built "
+        f"{_dt.datetime.now().isoformat(timespec='seconds')}.<br>"
+    )
+
+
 _CLASS = {"holds": "holds", "does not hold": "nothold", "not resolved": "unres", "not checked": "na"}
 
 
@@ -296,12 +311,7 @@ def build_report(out: str | Path, mesh_file: str | Path | None = None) -> Path:
     counts = {s: sum(r.state == s for r in results.values()) for s in ("done", "failed", "outdated", "missing")}
     total = sum((r.record or {}).get("wall_seconds") or 0.0 for r in results.values() if r.state == "done")
     parts = [
-        f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{_e(study.name)} study</title>"
-        f"<style>{_CSS}</style></head><body>",
-        f"<h1>{_e(study.title or study.name)}</h1>",
-        f"<p>Study <b>{_e(study.name)}</b> ({_e(study.source)})"
-        + (f", preset <b>{_e(study.preset)}</b>" if study.preset else "")
-        + f"; heartpatch {_e(heartpatch.__version__)}; report built {_dt.datetime.now().isoformat(timespec='seconds')}.<br>"
+        page_start("Study", study)
         + ", ".join(f"{v} {k}" for k, v in counts.items() if v)
         + f"; variant wall time {total:.0f} s in total"
         + (
