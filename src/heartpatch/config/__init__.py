@@ -5,7 +5,8 @@ forbids unknown keys. :func:`load_case` turns every validation problem into one 
 message names the field (``material.b_ff``), says what is allowed and, for a misspelt key, suggests the
 closest valid one ("did you mean 'b_ff'?").
 
-``base``  the machinery: :class:`Section`, :func:`validate`, :func:`closest`, :func:`read_toml`
+``base``  the machinery: :class:`Section`, :func:`validate`, :func:`closest`, :func:`read_toml`,
+          :func:`read_toml_text`
 ``case``  every section of a case file and :class:`CaseConfig`, :func:`load_case`, :func:`with_overrides`, the
           keys the hashes leave out at their neutral value (:data:`HASH_NEUTRAL`)
 
@@ -18,6 +19,7 @@ from heartpatch.config.base import (
     closest,
     format_validation_error,
     read_toml,
+    read_toml_text,
     reject_unknown_names,
     validate,
 )
@@ -48,6 +50,7 @@ __all__ = [
     "closest",
     "format_validation_error",
     "read_toml",
+    "read_toml_text",
     "reject_unknown_names",
     "validate",
     "ActivationConfig",

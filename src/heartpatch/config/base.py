@@ -79,19 +79,29 @@ def validate(model: type[BaseModel], data: dict, source: str = "config"):
 
 
 def read_toml(path: str | Path) -> dict:
-    """Read a TOML file, with a clear error for a missing file or a syntax error."""
+    """Read a case TOML file, with a clear error for a missing file or a syntax error."""
+    return read_toml_text(path)[0]
+
+
+def read_toml_text(
+    path: str | Path, what: str = "case", example: str | None = "examples/healthy_coarse.toml"
+) -> tuple[dict, str]:
+    """A TOML file's table and its text, with a clear error for a missing file, a binary file or a syntax error.
+
+    ``what`` names the kind of file in the errors ("case", "study", "design"), ``example`` one to look at.
+    """
     path = Path(path)
     if not path.is_file():
-        raise ConfigError(f"case file not found: {path}")
+        raise ConfigError(f"{what} file not found: {path}")
     try:
         text = path.read_text(encoding="utf-8")
     except UnicodeDecodeError as exc:
         raise ConfigError(
-            f"{path}: not a text file (byte {exc.start} is not UTF-8); a case is a TOML text file, e.g. "
-            "examples/healthy_coarse.toml"
+            f"{path}: not a text file (byte {exc.start} is not UTF-8); a {what} is a TOML text file"
+            + (f", e.g. {example}" if example else "")
         ) from None
     try:
-        return tomllib.loads(text)
+        return tomllib.loads(text), text
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: invalid TOML: {exc}") from None
 

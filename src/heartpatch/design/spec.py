@@ -32,14 +32,13 @@ from __future__ import annotations
 
 import copy
 import re
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from heartpatch.config import CaseConfig, validate
+from heartpatch.config import CaseConfig, read_toml_text, validate
 from heartpatch.design.sampling import Input, Space
 from heartpatch.errors import ConfigError
 from heartpatch.study.spec import base_case_path, deep_merge, nested, read_base_case
@@ -387,13 +386,7 @@ def _check_key(base: dict, key: str, values: tuple[float, ...], where: str) -> f
 def load_design(path: str | Path, preset: str | None = None) -> Design:
     """Read, validate and resolve a design TOML file."""
     path = Path(path)
-    if not path.is_file():
-        raise ConfigError(f"design file not found: {path}")
-    text = path.read_text()
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: invalid TOML: {exc}") from None
+    data, text = read_toml_text(path, "design", example="designs/patch_activation_fiber.toml")
     return parse_design(data, source=str(path), root=path.parent, preset=preset, text=text)
 
 

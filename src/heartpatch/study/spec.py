@@ -43,7 +43,7 @@ from pydantic import BaseModel, ConfigDict, Field, create_model, field_validator
 
 import heartpatch
 from heartpatch.calibration.store import resolution_file
-from heartpatch.config import CaseConfig, closest, validate, without_neutral_keys
+from heartpatch.config import CaseConfig, closest, read_toml_text, validate, without_neutral_keys
 from heartpatch.errors import ConfigError, HeartpatchError
 from heartpatch.run import case_hash
 from heartpatch.validation import validate_case
@@ -438,11 +438,7 @@ def study_path(name_or_path: str | Path) -> Path:
 def load_study(name_or_path: str | Path, preset: str | None = None) -> Study:
     """Read, validate and resolve a study (a TOML path or a built-in name such as ``"paper"``)."""
     path = study_path(name_or_path)
-    text = path.read_text()
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: invalid TOML: {exc}") from None
+    data, text = read_toml_text(path, "study", example=None)
     return parse_study(data, source=str(path), root=path.parent, preset=preset, text=text)
 
 
