@@ -7,6 +7,7 @@ import json
 
 import numpy as np
 import pytest
+from _cases import ONE_CYCLE, tiny_case
 from typer.testing import CliRunner
 
 from heartpatch.cli import app
@@ -69,10 +70,7 @@ def test_inflate_writes_pv_curve_fields_and_provenance(tmp_path):
 
 def test_run_writes_metrics_traces_loops_fields(tmp_path):
     case = tmp_path / "case.toml"
-    case.write_text(
-        'name = "tiny"\n[geometry]\nresolution = "coarse"\n[numerics]\ndegree = 1\n'
-        "[heartbeat]\nmax_cycles = 1\ndt_active = 0.01\ndt_passive = 0.05\ndt_min = 0.001\noutput_times = [0.2]\n"
-    )
+    case.write_text(tiny_case(heartbeat=ONE_CYCLE))
     out = tmp_path / "run"
     result = invoke("run", str(case), "--out", str(out))
     assert result.exit_code == 0, result.output

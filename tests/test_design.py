@@ -11,6 +11,7 @@ import tomllib
 
 import numpy as np
 import pytest
+from _cases import FAST_BEATS, tiny_case
 from pydantic import ValidationError
 
 from heartpatch.config import PatchSpec
@@ -33,11 +34,8 @@ from heartpatch.design import (
 from heartpatch.design.spec import SamplingSpec
 from heartpatch.errors import ConfigError
 
-BASE = """
-[design]
-name = "t"
-[base.geometry]
-resolution = "coarse"
+#: the patched heart of both designs here (after their [base] sections) and its first design variable
+PATCHED = """\
 [base.infarct]
 morphology = "acute"
 [base.patch]
@@ -47,6 +45,17 @@ fiber_angle = 0.0
 [[variable]]
 key = "patch.activation"
 bounds = [0.1, 0.9]
+"""
+
+BASE = (
+    """
+[design]
+name = "t"
+[base.geometry]
+resolution = "coarse"
+"""
+    + PATCHED
+    + """\
 [[variable]]
 key = "patch.fiber_angle"
 bounds = [0.0, 90.0]
@@ -74,6 +83,7 @@ at = { "patch.activation" = 0.1 }
 numerics.degree = 1
 sampling = { initial = 4, budget = 6 }
 """
+)
 
 
 def design_of(text: str, preset=None):
@@ -429,29 +439,15 @@ def test_fiber_angle_0_and_90_are_the_circumferential_and_longitudinal_patch_fib
 # ==============================================================================================================
 # a real tiny design end to end (the coarse heart, one large-step beat per run)
 # ==============================================================================================================
-TINY = """
+TINY = (
+    """
 [design]
 name = "tiny"
 start_from_healthy = false   # one beat each from rest: healthy, fibrotic and patched compare like with like
-[base.geometry]
-resolution = "coarse"
-[base.numerics]
-degree = 1
-[base.heartbeat]
-max_cycles = 1
-prefit = false
-dt_active = 0.05
-dt_passive = 0.2
-output_times = [0.2]
-[base.infarct]
-morphology = "acute"
-[base.patch]
-kind = "transmural"
-activation = 0.5
-fiber_angle = 0.0
-[[variable]]
-key = "patch.activation"
-bounds = [0.1, 0.9]
+"""
+    + tiny_case(None, base=True, heartbeat=FAST_BEATS)
+    + PATCHED
+    + """\
 [[objective]]
 output = "FR(SV)"
 [[objective]]
@@ -473,6 +469,7 @@ name = "basic"
 label = "Basic"
 at = { "patch.activation" = 0.1 }
 """
+)
 
 
 @pytest.mark.slow

@@ -14,7 +14,7 @@ import meshio
 import numpy as np
 import pytest
 import ufl
-from _cases import check, cli, runner, write
+from _cases import ONE_CYCLE, check, cli, runner, tiny_case, write
 from scipy.spatial import cKDTree
 
 import dolfinx
@@ -231,21 +231,6 @@ def test_a_transmural_patch_turns_file_fibres_circumferential(biv_coarse, files)
     assert np.allclose(np.linalg.norm(_vectors(tissue.e_f), axis=1), 1.0)
 
 
-TINY_FILE = """\
-name = "{name}"
-[geometry]
-resolution = "coarse"
-[numerics]
-degree = 1
-[heartbeat]
-max_cycles = 1
-dt_active = 0.01
-dt_passive = 0.05
-dt_min = 0.001
-output_times = [0.2]
-"""
-
-
 def test_check_show_and_run_with_file_fibres(tmp_path, biv_coarse, rule, files):
     """The commands on a case with point-data fibres (equal to the rule-based ones) next to it: check lists
     the file, show renders it, and a short run gives the rule-based run's metrics.
@@ -258,10 +243,8 @@ def test_check_show_and_run_with_file_fibres(tmp_path, biv_coarse, rule, files):
     import shutil
 
     shutil.copy(files["point"], tmp_path / "fibres.vtu")
-    case = write(
-        tmp_path / "file.toml",
-        TINY_FILE.format(name="file") + '[fibers]\nspace = "P1"\nsource = "file"\npath = "fibres.vtu"\n',
-    )
+    fibres = {"space": "P1", "source": "file", "path": "fibres.vtu"}
+    case = write(tmp_path / "file.toml", tiny_case("file", heartbeat=ONE_CYCLE, fibers=fibres))
     code, out, _ = check(case)
     assert code == 0, out
     assert "fibers" in out and "fibres.vtu:fiber" in out and "per node" in out and "sheet fibres.vtu:sheet" in out
@@ -277,7 +260,7 @@ def test_check_show_and_run_with_file_fibres(tmp_path, biv_coarse, rule, files):
     _, at_fixture = cKDTree(gather_mesh(biv_coarse).points).query(grid.points)
     alpha = nodal_values(rule["P1"].alpha)[at_fixture]  # the file's fibres are the rule-based ones: same helix angle
     assert np.allclose(np.cos(np.radians(2 * (grid.point_data["helix_angle"] - alpha))), 1.0)
-    reference = write(tmp_path / "rule.toml", TINY_FILE.format(name="rule") + '[fibers]\nspace = "P1"\n')
+    reference = write(tmp_path / "rule.toml", tiny_case("rule", heartbeat=ONE_CYCLE, fibers={"space": "P1"}))
     metrics = {}
     for name, path in (("file", case), ("rule", reference)):
         result = runner.invoke(app, ["run", str(path), "--out", str(tmp_path / name)])

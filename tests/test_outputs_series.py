@@ -8,7 +8,7 @@ import xml.etree.ElementTree as ET
 
 import numpy as np
 import pytest
-from _cases import runner, write
+from _cases import ONE_CYCLE, runner, tiny_case, write
 from rich.console import Console
 
 from heartpatch.cli import app
@@ -88,22 +88,7 @@ def test_run_writes_a_last_cycle_series_and_plain_progress(tmp_path):
     has plain progress lines with cycle, time, phase and elapsed time."""
     import meshio
 
-    case = write(
-        tmp_path / "case.toml",
-        """\
-        name = "tiny"
-        [geometry]
-        resolution = "coarse"
-        [numerics]
-        degree = 1
-        [heartbeat]
-        max_cycles = 1
-        dt_active = 0.01
-        dt_passive = 0.05
-        dt_min = 0.001
-        output_times = [0.0, 0.2, 0.4]
-        """,
-    )
+    case = write(tmp_path / "case.toml", tiny_case(heartbeat={**ONE_CYCLE, "output_times": [0.0, 0.2, 0.4]}))
     out = tmp_path / "run"
     result = runner.invoke(app, ["run", str(case), "--out", str(out)])
     assert result.exit_code == 0, result.output

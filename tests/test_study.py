@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _cases import tiny_study
 
 from heartpatch.errors import ConfigError
 from heartpatch.rundir import RunDirectory
@@ -395,31 +396,16 @@ def test_half_written_and_stale_variant_dirs_are_not_results(tmp_path):
 # ==============================================================================================================
 # the runner (real child processes)
 # ==============================================================================================================
-TINY = """
-[study]
-name = "tiny"
-healthy = "healthy"
-[base.geometry]
-resolution = "coarse"
-[base.numerics]
-degree = 1
-[base.heartbeat]
-max_cycles = 1
-prefit = false   # one beat each from the same state (rest), so that healthy and fibrotic compare like with like
-dt_active = 0.05
-dt_passive = 0.2
-output_times = [0.2]
-[variants.healthy]
-group = "baseline"
-[variants.fibrotic]
-group = "baseline"
-infarct = { kappa = 10.7 }
+TINY = tiny_study(
+    "tiny",
+    """\
 [variants.broken]            # forced to fail: one Newton iteration per step is never enough
 group = "baseline"
 reference = "fibrotic"
 extends = "fibrotic"
 numerics.max_iterations = 1
-"""
+""",
+)
 
 
 def _lv(out, name):

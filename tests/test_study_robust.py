@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 
-from _cases import HEARTPATCH, cli
+from _cases import HEARTPATCH, cli, tiny_study
 from heartpatch.rundir import RunDirectory
 from heartpatch.study import VARIANTS_DIR, variant_run
 from heartpatch.study.claim import (
@@ -90,27 +90,7 @@ def test_a_claim_being_written_holds_for_a_while(tmp_path):
 # ==============================================================================================================
 # real runners
 # ==============================================================================================================
-TINY2 = """
-[study]
-name = "tiny2"
-healthy = "healthy"
-[base.geometry]
-resolution = "coarse"
-[base.numerics]
-degree = 1
-[base.heartbeat]
-max_cycles = 2
-min_cycles = 2
-prefit = false
-dt_active = 0.05
-dt_passive = 0.2
-output_times = [0.2]
-[variants.healthy]
-group = "baseline"
-[variants.fibrotic]
-group = "baseline"
-infarct = { kappa = 10.7 }
-"""
+TINY2 = tiny_study("tiny2", max_cycles=2, min_cycles=2)
 NAMES = ("healthy", "fibrotic")
 
 
