@@ -152,6 +152,10 @@ def to_markdown(data: dict) -> str:
     resolved = [
         (n, k) for n, row in data["variants"].items() for k, d in row.items() if k not in INFO and d["resolved"]
     ]
+    measured = [d for row in data["variants"].values() for k, d in row.items() if k not in INFO and d["difference"]]
+    if not measured:
+        lines.append("No difference measured: no variant finished in both modes.\n")
+        return "\n".join(lines)
     lines.append(
         "Resolved differences: "
         + (", ".join(f"{n} {k}" for n, k in resolved) if resolved else "none (every difference within its uncertainty)")
