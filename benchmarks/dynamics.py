@@ -1,12 +1,11 @@
 """Benchmark: the paper's dynamic problem (rho u'', SPEC 3) against the study's quasi-static one (issue 14, item 5).
 
-Runs the same variants of the paper study (default: healthy, fibrotic, active_50 and surface) twice through the study
-runner, once with ``heartbeat.mode = "quasistatic"`` and once with ``"dynamic"`` (generalized-alpha, rho = 1.055e-6
-kg/mm^3), each to its periodic state (``max_cycles``, ``periodicity_tol`` of the study unless overridden), on the
-calibrated heart of ``--resolution``. The variants keep the study's ``start_from`` within each mode (the fibrotic
-heart and the transmural patch start from that mode's periodic healthy heart); a dynamic run cannot start from a
-quasi-static state (the study refuses a start across modes), so the dynamic healthy and surface hearts start from
-rest without the quasi-static PV prefit.
+Runs variants of the paper study (default: healthy, fibrotic, active_50 and surface) quasi-static to their periodic
+state (``max_cycles``, ``periodicity_tol`` of the study), and then each once more with ``heartbeat.mode =
+"dynamic"`` (generalized-alpha, rho = 1.055e-6 kg/mm^3) from its own quasi-static periodic state with the wall at
+rest (``start_from``; the dynamic beat has no PV prefit, and from rest its closed loop relaxes over tens of cycles),
+for ``--dynamic-cycles`` cycles or until periodic. Both are variants of one study (``<name>`` and
+``<name>_dynamic``) on the calibrated heart of ``--resolution``, through the study runner (cache, resume, jobs).
 
 For every metric (LV and RV EDV, ESV, SV, EF, SW, peak pressure) and every LV fractional recovery it records the
 quasi-static value, the dynamic value, their difference, and the numerical uncertainty of that difference (the
@@ -17,6 +16,8 @@ directory stays under ``--out`` and a re-run resumes it (the study cache).
 
     python benchmarks/dynamics.py --resolution coarse --out results/dynamics_coarse
     python benchmarks/dynamics.py --resolution default --out results/dynamics_default   # the issue's heart (hours)
+
+The dynamic FRs are those of the dynamic variants against the dynamic healthy and fibrotic hearts.
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _common  # noqa: E402
 
+from heartpatch.metrics import fractional_recovery, fractional_recovery_uncertainty  # noqa: E402
 from heartpatch.report.findings import METRICS  # noqa: E402
 from heartpatch.report.record import study_record  # noqa: E402
 from heartpatch.report.uncertainty import CHAMBERS  # noqa: E402
@@ -41,17 +43,28 @@ MODES = ("quasistatic", "dynamic")
 VARIANTS = ["healthy", "fibrotic", "active_50", "surface"]
 
 
-def mode_study(mode: str, resolution: str, max_cycles: int | None, tol: float | None):
-    """The paper study with a preset that runs ``mode`` on ``resolution`` (every other key as the study has it)."""
+def dynamic_name(name: str) -> str:
+    return f"{name}_dynamic"
+
+
+def both_modes_study(resolution: str, variants: list[str], dynamic_cycles: int):
+    """The paper study on ``resolution`` (preset "quasistatic": the resolution only) with a dynamic twin of each of
+    ``variants`` that starts from that variant's quasi-static periodic state."""
     text = PAPER.read_text()
     data = tomllib.loads(text)
-    heartbeat: dict = {"mode": mode}
-    if max_cycles is not None:
-        heartbeat["max_cycles"] = max_cycles
-    if tol is not None:
-        heartbeat["periodicity_tol"] = tol
-    data.setdefault("presets", {})[mode] = {"geometry": {"resolution": resolution}, "heartbeat": heartbeat}
-    return parse_study(data, source=str(PAPER), root=PAPER.parent, preset=mode, text=text)
+    data.setdefault("presets", {})["quasistatic"] = {"geometry": {"resolution": resolution}}
+    for name in variants:
+        v = data["variants"][name]
+        ref = v.get("reference")
+        data["variants"][dynamic_name(name)] = {
+            "label": f"{v.get('label', name)} (dynamic)",
+            "group": v.get("group", "baseline"),
+            "extends": name,
+            "start_from": name,
+            **({"reference": dynamic_name(ref)} if ref else {}),
+            "heartbeat": {"mode": "dynamic", "max_cycles": dynamic_cycles},
+        }
+    return parse_study(data, source=str(PAPER), root=PAPER.parent, preset="quasistatic", text=text)
 
 
 def difference(qs: dict | None, dyn: dict | None) -> dict:
@@ -86,15 +99,30 @@ def cycle_log(out: Path, name: str) -> list[dict]:
     return []
 
 
-def compare(records: dict, variants: list[str], outs: dict) -> dict:
+def dynamic_fr(record: dict, name: str, ref: str | None, key: str) -> dict | None:
+    """FR of ``key`` of the dynamic twin of ``name`` against the dynamic twins of its reference ``ref`` and of the
+    healthy heart (SPEC 9)."""
+    v = record["variants"]
+    trio = [v.get(dynamic_name(n), {}).get("metrics", {}).get("LV", {}).get(key) for n in (name, ref, "healthy")]
+    if ref is None or any(not x or x.get("value") is None for x in trio):
+        return None
+    (xp, up), (xf, uf), (xh, uh) = ((x["value"], x.get("uncertainty")) for x in trio)
+    return {
+        "value": fractional_recovery(xp, xf, xh),
+        "uncertainty": fractional_recovery_uncertainty(xp, xf, xh, up, uf, uh),
+    }
+
+
+def compare(record: dict, variants: list[str], out: Path, refs: dict) -> dict:
     rows = {}
     for name in variants:
-        q, y = (records[m]["variants"].get(name, {}) for m in MODES)
+        names = {"quasistatic": name, "dynamic": dynamic_name(name)}
+        q, y = (record["variants"].get(names[m], {}) for m in MODES)
         row = {
-            "state": {m: records[m]["variants"].get(name, {}).get("state", "not run") for m in MODES},
-            "message": {m: records[m]["variants"].get(name, {}).get("message") for m in MODES},
-            "cycle_log": {m: cycle_log(outs[m], name) for m in MODES},
-            "cycles": {m: records[m]["variants"].get(name, {}).get("cycles") for m in MODES},
+            "state": {m: record["variants"].get(names[m], {}).get("state", "not run") for m in MODES},
+            "message": {m: record["variants"].get(names[m], {}).get("message") for m in MODES},
+            "cycle_log": {m: cycle_log(out, names[m]) for m in MODES},
+            "cycles": {m: record["variants"].get(names[m], {}).get("cycles") for m in MODES},
         }
         for c in CHAMBERS:
             for k in METRICS:
@@ -102,7 +130,7 @@ def compare(records: dict, variants: list[str], outs: dict) -> dict:
                     q.get("metrics", {}).get(c, {}).get(k), y.get("metrics", {}).get(c, {}).get(k)
                 )
         for k in METRICS:
-            row[f"FR {k}"] = difference(q.get("fr", {}).get(k), y.get("fr", {}).get(k))
+            row[f"FR {k}"] = difference(q.get("fr", {}).get(k), dynamic_fr(record, name, refs.get(name), k))
         rows[name] = row
     return rows
 
@@ -119,13 +147,10 @@ def to_markdown(data: dict) -> str:
         f"# Dynamic vs quasi-static heartbeat ({data['resolution']} heart, calibrated healthy case)\n",
         f"machine: {data['machine']}; commit {data['commit']}\n",
         *(f"remark: {r}\n" for r in data["remarks"]),
-        "Each mode runs the variants to their periodic state through the study runner; `difference` is dynamic minus "
+        "Quasi-static variants run to their periodic state, each dynamic twin from it; `difference` is dynamic minus "
         "quasi-static, `u` the sum of the two numerical uncertainties "
         f"({data['uncertainty_method']}); resolved = |difference| > u.\n",
-        "| mode | wall s |",
-        "|---|---|",
-        *(f"| {m} | {data['seconds'][m]:.0f} |" for m in MODES if data["seconds"].get(m) is not None),
-        "",
+        *([] if data["seconds"] is None else [f"wall time of the last invocation: {data['seconds']:.0f} s\n"]),
     ]
     for name, row in data["variants"].items():
         cyc = row["cycles"]
@@ -169,8 +194,7 @@ def main() -> None:
     ap.add_argument("--resolution", default="coarse")
     ap.add_argument("--variants", nargs="+", default=VARIANTS)
     ap.add_argument("--jobs", type=int, default=2)
-    ap.add_argument("--max-cycles", type=int, help="override the study's max_cycles")
-    ap.add_argument("--periodicity-tol", type=float, help="override the study's periodicity_tol")
+    ap.add_argument("--dynamic-cycles", type=int, default=4, help="cycles of each dynamic twin at most")
     ap.add_argument("--out", type=Path, required=True, help="directory of the two studies (re-running resumes them)")
     ap.add_argument("--remark", action="append", default=[], help="a line on the conditions of the run")
     ap.add_argument(
@@ -181,14 +205,14 @@ def main() -> None:
     )
     args = ap.parse_args()
     commit = _common.commit()
-    records, seconds, outs = {}, {}, {m: args.out / m for m in MODES}
-    for mode in MODES:
-        if not args.summarise:
-            study = mode_study(mode, args.resolution, args.max_cycles, args.periodicity_tol)
-            t0 = time.perf_counter()
-            run_study(study, outs[mode], jobs=args.jobs, only=args.variants)  # a failed variant is in the record
-            seconds[mode] = time.perf_counter() - t0
-        records[mode] = study_record(outs[mode])
+    seconds = None
+    study = both_modes_study(args.resolution, args.variants, args.dynamic_cycles)
+    if not args.summarise:
+        t0 = time.perf_counter()
+        only = [*args.variants, *(dynamic_name(n) for n in args.variants)]
+        run_study(study, args.out, jobs=args.jobs, only=only)  # a failed variant is in the record
+        seconds = time.perf_counter() - t0
+    record = study_record(args.out)
     data = {
         "benchmark": "dynamic vs quasi-static",
         "resolution": args.resolution,
@@ -196,8 +220,8 @@ def main() -> None:
         "commit": commit,
         "remarks": args.remark,
         "seconds": seconds,
-        "uncertainty_method": records["quasistatic"]["uncertainty"]["method"],
-        "variants": compare(records, args.variants, outs),
+        "uncertainty_method": record["uncertainty"]["method"],
+        "variants": compare(record, args.variants, args.out, {n: study.variants[n].reference for n in args.variants}),
     }
     _common.write(f"dynamics_{args.resolution}", data, to_markdown(data))
 

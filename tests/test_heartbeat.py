@@ -144,6 +144,28 @@ def test_dynamic_mode_reduces_to_quasistatic_and_inertia_is_small(tmp_path):
     assert np.abs(runs["heart"].mechanics.dynamics.v_n.x.array).max() > 0
 
 
+def test_a_dynamic_run_starts_from_a_quasistatic_state_at_rest(one_beat):
+    """A quasi-static checkpoint (no u_n, v_n, a_n) starts a dynamic run with the wall at rest in that state, and the
+    first dynamic steps from it stay close to the quasi-static ones (inertia small, SPEC 3)."""
+    _, _, ckpt, cache = one_beat
+    heart_qs, hb_ref = make_heartbeat(cache=cache)
+    hb_ref.load(ckpt)
+    heart, hb = make_heartbeat(dynamics=GeneralizedAlpha(rho=1.055e-6, rho_inf=0.8), cache=cache)
+    hb.load(ckpt)
+    d = heart.mechanics.dynamics
+    np.testing.assert_array_equal(heart.mechanics.u.x.array, heart_qs.mechanics.u.x.array)
+    np.testing.assert_array_equal(d.u_n.x.array, heart.mechanics.u.x.array)
+    assert not d.v_n.x.array.any() and not d.a_n.x.array.any()
+    for c, p in heart_qs.mechanics.pressures().items():
+        assert d.pressure_n(c, heart.mechanics.geometry.mesh).value == pytest.approx(p)
+    for _ in range(3):
+        hb.step(0.01)
+        hb_ref.step(0.01)
+    assert np.abs(d.v_n.x.array).max() > 0
+    for c, p in hb_ref.mech.pressures().items():
+        assert abs(hb.mech.pressures()[c] - p) < 0.4  # kPa, as from rest
+
+
 def test_dynamic_runs_are_not_moved_between_cycles(tmp_path, monkeypatch):
     """The defect-corrected restart replaces the 0D state but not the wall's velocity: quasi-static only (in dynamic
     mode the next cycle failed at its first step, benchmarks/results/dynamics_coarse.md). Three non-periodic cycles

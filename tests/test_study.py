@@ -539,6 +539,11 @@ def test_start_from_is_checked_and_hashes_the_start():
     )
     with pytest.raises(ConfigError, match="start_from = 'healthy' needs the same mesh"):
         study_of(surface)
+    # the mode does not change the mesh: a dynamic variant starts from the quasi-static state (the wall at rest)
+    dyn = study_of(text.replace("[variants.basic]\n", "[variants.basic]\nheartbeat.mode = 'dynamic'\n"))
+    assert (
+        dyn.variants["basic"].start_from == "healthy" and dyn.variants["basic"].config["heartbeat"]["mode"] == "dynamic"
+    )
     # a preset with start_from = false: every variant from rest
     rest = study_of(text.replace("[presets.quick]\n", "[presets.quick]\nstart_from = false\n"), preset="quick")
     assert rest.variants["basic"].start_from is None and rest.variants["basic"].start_hash is None

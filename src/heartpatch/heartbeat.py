@@ -288,20 +288,30 @@ class CoupledHeartbeat:
         """Continue from a checkpoint written by :meth:`save`; returns its state dict.
 
         ``resume=False``: start a new run from that state (e.g. a variant from a periodic healthy beat), the
-        clock at 0 and no traces. ``resume=True``: continue the same run (after a crash or to add cycles),
+        clock at 0 and no traces; a dynamic run started from a quasi-static checkpoint starts with the wall at rest
+        in its state (u_n = u, v_n = a_n = 0, the loads of the last step those of this one). ``resume=True``: continue the same run (after a crash or to add cycles),
         with its traces and cycle count.
         """
-        from heartpatch.checkpoint import load_checkpoint
+        from heartpatch.checkpoint import inspect_checkpoint, load_checkpoint
 
         fields = {"u": self.mech.u}
-        if self.mech.dynamics is not None:
-            d = self.mech.dynamics
+        d = self.mech.dynamics
+        # a dynamic run may start from a quasi-static state (no u_n, v_n, a_n): the wall at rest in that state
+        from_static = d is not None and not resume and "v_n" not in inspect_checkpoint(path).fields
+        if d is not None and not from_static:
             fields.update(u_n=d.u_n, v_n=d.v_n, a_n=d.a_n)
         state = load_checkpoint(path, fields)
         self.mech.set_pressures(state["pressures"])
-        if self.mech.dynamics is not None:
+        if from_static:
+            d.u_n.x.array[:] = self.mech.u.x.array
+            d.v_n.x.array[:] = 0.0
+            d.a_n.x.array[:] = 0.0
+            for f in (d.u_n, d.v_n, d.a_n):
+                f.x.scatter_forward()
+            state["pressures_n"] = dict(state["pressures"])
+        if d is not None:
             for c, p in state.get("pressures_n", {}).items():
-                self.mech.dynamics.pressure_n(c, self.mech.geometry.mesh).value = p
+                d.pressure_n(c, self.mech.geometry.mesh).value = p
         self.x = np.asarray(state["x"], dtype=float)
         # a checkpoint is taken at a cycle end: time restarts from 0 (the 0D state carries the history)
         self.t = 0.0

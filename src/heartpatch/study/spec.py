@@ -273,7 +273,8 @@ def variant_hash(config: dict, start_hash: str | None = None) -> str:
 def mesh_key(config: dict) -> str:
     """What decides the mesh and the discretisation of a variant's heart: variants with the same key can start
     from each other's states (checkpoints are matched by dof coordinates). A thinned infarct and a surface patch
-    change the mesh, so their sections count."""
+    change the mesh, so their sections count; the mode does not (a dynamic run starts from a quasi-static state
+    with the wall at rest, :meth:`heartpatch.heartbeat.CoupledHeartbeat.load`)."""
     inf, patch = config.get("infarct"), config.get("patch")
     mesh_changing = {
         "infarct": inf if inf is not None and inf.get("morphology") == "thinned" else None,
@@ -284,7 +285,6 @@ def mesh_key(config: dict) -> str:
     key = {
         "geometry": config["geometry"],
         "degree": config["numerics"]["degree"],
-        "mode": config["heartbeat"]["mode"],
         **mesh_changing,
     }
     return json.dumps(key, sort_keys=True)
@@ -589,7 +589,7 @@ def _resolve_starts(variants: dict[str, Variant], starts: dict[str, str | None],
         if mesh_key(variants[name].config) != mesh_key(variants[start].config):
             raise ConfigError(
                 f"{source}: variant '{name}': start_from = '{start}' needs the same mesh and discretisation "
-                "(geometry, numerics.degree, heartbeat.mode; a thinned infarct or a surface patch changes the mesh)"
+                "(geometry, numerics.degree; a thinned infarct or a surface patch changes the mesh)"
             )
     resolved: dict[str, Variant] = {}
 
