@@ -287,10 +287,9 @@ class CoupledHeartbeat:
     def load(self, path, resume: bool = False) -> dict:
         """Continue from a checkpoint written by :meth:`save`; returns its state dict.
 
-        ``resume=False``: start a new run from that state (e.g. a variant from a periodic healthy beat), the
-        clock at 0 and no traces; a dynamic run started from a quasi-static checkpoint starts with the wall at rest
-        in its state (u_n = u, v_n = a_n = 0, the loads of the last step those of this one). ``resume=True``: continue the same run (after a crash or to add cycles),
-        with its traces and cycle count.
+        ``resume=False``: a new run from that state (e.g. a variant from a periodic healthy beat), the clock at 0,
+        no traces; a dynamic run from a quasi-static checkpoint starts with the wall at rest in it (u_n = u, v_n =
+        a_n = 0). ``resume=True``: the same run continued (after a crash, or to add cycles), traces and cycles kept.
         """
         from heartpatch.checkpoint import inspect_checkpoint, load_checkpoint
 
@@ -588,9 +587,8 @@ class CoupledHeartbeat:
         - ``accelerate``: after each cycle that is not periodic, :meth:`correct_circulation` starts the next one
           from the fixed point of the defect-corrected surrogate, with secants from the earlier cycles of this
           run (except a first cycle from rest, far from the periodic state and not in the linear range).
-          Quasi-static only, like the prefit: the correction replaces the 0D state but not the wall's velocity
-          and acceleration, and in dynamic mode the next cycle then failed at its first step (coarse calibrated
-          heart, benchmarks/results/dynamics_coarse.md: healthy after cycle 4, surface after cycle 3).
+          Quasi-static only, like the prefit: it moves the 0D state, not the wall's velocity, and a dynamic heart
+          then failed at the next cycle's first step (benchmarks/results/dynamics_coarse.md).
 
         Calibrated coarse heart (benchmarks/heartbeat.py): periodic to 1e-3 in 3 beats with both, 4 without the
         prefit, more than 7 with neither; the default heart (P2) in 3 with both.
