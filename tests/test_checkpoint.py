@@ -48,9 +48,10 @@ def test_restart_checkpoint_is_validated(tmp_path):
     p2 = fake_checkpoint(tmp_path / "p2.npz", degree=2, cycle_end=True)
     _, _, exc = check(case, "--restart", p2)
     assert "holds P2 displacements, this case has numerics.degree = 1" in str(exc)
+    # a quasi-static state starts a dynamic run (the wall at rest in it, CoupledHeartbeat.load)
     quasi = fake_checkpoint(tmp_path / "quasi.npz", degree=1, cycle_end=True)
-    _, _, exc = check(dynamic, "--restart", quasi)
-    assert "written by a quasi-static run (no fields u_n, v_n, a_n)" in str(exc)
+    code, _, exc = check(dynamic, "--restart", quasi)
+    assert exc is None and code == 0
     mid = fake_checkpoint(tmp_path / "failed.npz", degree=1, cycle_end=False, t=0.3)
     _, _, exc = check(case, "--restart", mid)
     assert "is the last good state of a failed run (t = 0.3 s, within a cycle)" in str(exc)

@@ -491,12 +491,14 @@ def check_restart(case: CaseConfig, path, mesh_hash: str | None = None):
             f"--restart: {path} is the last good state of a failed run (t = {s.get('t', float('nan')):.4g} s, "
             "within a cycle); restart from a cycle-end checkpoint.npz"
         )
+    # a quasi-static checkpoint (no u_n, v_n, a_n) may start a dynamic run: the wall at rest in that state
+    # (CoupledHeartbeat.load); only a dynamic checkpoint with part of its history is refused
     if case.heartbeat.mode == "dynamic":
         missing = [f for f in ("u_n", "v_n", "a_n") if f not in info.fields]
-        if missing:
+        if missing and len(missing) < 3:
             raise ConfigError(
-                f"--restart: {path} was written by a quasi-static run (no fields {', '.join(missing)}); "
-                "heartbeat.mode = 'dynamic' needs a checkpoint of a dynamic run"
+                f"--restart: {path} lacks the fields {', '.join(missing)} of a dynamic run's history; restart "
+                "from a checkpoint of a dynamic run or of a quasi-static one (the wall then starts at rest)"
             )
     degree = s.get("degree")
     if degree is not None and int(degree) != case.numerics.degree:
