@@ -32,7 +32,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _common  # noqa: E402
 
-from heartpatch.metrics import fractional_recovery, fractional_recovery_uncertainty  # noqa: E402
+from heartpatch.metrics import add_uncertainties, fractional_recovery, fractional_recovery_uncertainty  # noqa: E402
 from heartpatch.report.findings import METRICS  # noqa: E402
 from heartpatch.report.record import study_record  # noqa: E402
 from heartpatch.report.uncertainty import CHAMBERS  # noqa: E402
@@ -72,8 +72,7 @@ def difference(qs: dict | None, dyn: dict | None) -> dict:
     if not qs or not dyn or qs.get("value") is None or dyn.get("value") is None:
         return {"quasistatic": qs, "dynamic": dyn, "difference": None, "uncertainty": None, "resolved": None}
     d = dyn["value"] - qs["value"]
-    us = [x.get("uncertainty") for x in (qs, dyn)]
-    u = None if any(v is None for v in us) else sum(us)  # added: errors of unknown sign (report.uncertainty)
+    u = add_uncertainties(qs.get("uncertainty"), dyn.get("uncertainty"))
     rel = d / qs["value"] if qs["value"] else None
     return {
         "quasistatic": qs,

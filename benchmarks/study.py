@@ -32,6 +32,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _common  # noqa: E402
 
+from heartpatch.metrics import add_uncertainties  # noqa: E402
 from heartpatch.report.record import study_record  # noqa: E402
 from heartpatch.study import read_run_json, variant_run  # noqa: E402
 
@@ -102,8 +103,8 @@ def paper_table(variants: dict) -> list[str]:
         ph, pf = ((v.get("paper") or {}).get(k) for v in (h, f))
         if xh and xf and xh.get("value") and xf.get("value") is not None:
             here = 100.0 * (xf["value"] - xh["value"]) / xh["value"]
-            uh, uf = xh.get("uncertainty"), xf.get("uncertainty")
-            u = "" if uh is None or uf is None else f" ± {100.0 * (uh**2 + uf**2) ** 0.5 / xh['value']:.2g}"
+            u_diff = add_uncertainties(xh.get("uncertainty"), xf.get("uncertainty"))  # worst case, as in the report
+            u = "" if u_diff is None else f" ± {100.0 * u_diff / xh['value']:.2g}"
             there = "" if not ph or pf is None else f", paper {100.0 * (pf - ph) / ph:+.1f} %"
             cost.append(f"{k} {here:+.1f}{u} %{there}")
     if cost:

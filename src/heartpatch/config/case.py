@@ -553,23 +553,26 @@ HASH_NEUTRAL: dict[tuple[str, ...], object] = {
 HASH_AS: dict[tuple[str, ...], object] = {("numerics", "acceleration"): "none"}
 
 
+def _table_of(data: dict, path: tuple[str, ...]) -> tuple[dict | None, str]:
+    """The table of a dumped case that holds the key ``path[-1]`` (None if a parent is missing), and that key."""
+    *parents, key = path
+    table = data
+    for k in parents:
+        table = table.get(k) if isinstance(table, dict) else None
+    return (table if isinstance(table, dict) else None), key
+
+
 def without_neutral_keys(data: dict) -> dict:
     """A case as dumped (``model_dump(mode="json")``) without the :data:`HASH_NEUTRAL` keys at their neutral value,
     and with the :data:`HASH_AS` keys at their hashed value (a copy; ``data`` is not changed)."""
     data = copy.deepcopy(data)
     for path, value in HASH_AS.items():
-        *parents, key = path
-        table = data
-        for k in parents:
-            table = table.get(k) if isinstance(table, dict) else None
-        if isinstance(table, dict) and key in table:
+        table, key = _table_of(data, path)
+        if table is not None and key in table:
             table[key] = value
     for path, neutral in HASH_NEUTRAL.items():
-        *parents, key = path
-        table = data
-        for k in parents:
-            table = table.get(k) if isinstance(table, dict) else None
-        if isinstance(table, dict) and key in table and table[key] == neutral:
+        table, key = _table_of(data, path)
+        if table is not None and key in table and table[key] == neutral:
             del table[key]
     return data
 

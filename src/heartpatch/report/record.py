@@ -3,8 +3,9 @@
 :func:`study_record` is what ``benchmarks/study.py`` keeps in ``benchmarks/results/study_<preset>.json`` (the
 same numbers as the report's ``metrics.csv``): per variant LV and RV EDV, ESV, SV, EF, SW, peak pressure, the
 periodicity error, the LV fractional recovery of each metric, each ``{"value": x, "uncertainty": u}`` (u None if
-unknown), the paper's Table 3 values and their FR beside them (exact), and the findings' verdicts. :func:`findings_from_record` recomputes the verdicts from a record alone
-(with the study file for who is who), so a stored record can be checked without the result directories.
+unknown), the paper's Table 3 values and their FR beside them (exact), and the findings' verdicts.
+:func:`findings_from_record` recomputes the verdicts from a record alone (with the study file for who is who), so a
+stored record can be checked without the result directories.
 """
 
 from __future__ import annotations
