@@ -47,7 +47,7 @@ def dynamic_name(name: str) -> str:
     return f"{name}_dynamic"
 
 
-def both_modes_study(resolution: str, variants: list[str], dynamic_cycles: int):
+def both_modes_study(resolution: str, variants: list[str], dynamic_cycles: int, rho_inf: float | None = None):
     """The paper study on ``resolution`` (preset "quasistatic": the resolution only) with a dynamic twin of each of
     ``variants`` that starts from that variant's quasi-static periodic state."""
     text = PAPER.read_text()
@@ -62,7 +62,8 @@ def both_modes_study(resolution: str, variants: list[str], dynamic_cycles: int):
             "extends": name,
             "start_from": name,
             **({"reference": dynamic_name(ref)} if ref else {}),
-            "heartbeat": {"mode": "dynamic", "max_cycles": dynamic_cycles},
+            "heartbeat": {"mode": "dynamic", "max_cycles": dynamic_cycles}
+            | ({} if rho_inf is None else {"rho_inf": rho_inf}),
         }
     return parse_study(data, source=str(PAPER), root=PAPER.parent, preset="quasistatic", text=text)
 
@@ -194,6 +195,9 @@ def main() -> None:
     ap.add_argument("--variants", nargs="+", default=VARIANTS)
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--dynamic-cycles", type=int, default=4, help="cycles of each dynamic twin at most")
+    ap.add_argument(
+        "--rho-inf", type=float, help="generalized-alpha spectral radius of the dynamic twins (case default)"
+    )
     ap.add_argument("--out", type=Path, required=True, help="directory of the two studies (re-running resumes them)")
     ap.add_argument("--remark", action="append", default=[], help="a line on the conditions of the run")
     ap.add_argument(
@@ -205,7 +209,7 @@ def main() -> None:
     args = ap.parse_args()
     commit = _common.commit()
     seconds = None
-    study = both_modes_study(args.resolution, args.variants, args.dynamic_cycles)
+    study = both_modes_study(args.resolution, args.variants, args.dynamic_cycles, args.rho_inf)
     if not args.summarise:
         t0 = time.perf_counter()
         only = [*args.variants, *(dynamic_name(n) for n in args.variants)]
