@@ -43,14 +43,12 @@ def worker(args) -> None:
     from heartpatch.run import cycle_metrics, heartbeat_traces
 
     comm = MPI.COMM_WORLD
-    if args.jit == "fast":
-        import heartpatch.mechanics as mechanics
-
-        mechanics.DEFAULT_JIT_OPTIONS = mechanics.FAST_JIT_OPTIONS
     overrides = {
         "geometry.resolution": args.resolution,
         "numerics.degree": args.degree,
         "numerics.acceleration": args.acceleration,
+        "numerics.jit": args.jit,
+        "numerics.refresh": args.refresh,
     }
     if args.quadrature_degree:
         overrides["numerics.quadrature_degree"] = args.quadrature_degree
@@ -97,6 +95,7 @@ def worker(args) -> None:
         "predictor": hb.predictor,
         "quadrature_degree": cfg.numerics.quadrature_degree,
         "jit": args.jit,
+        "refresh": args.refresh,
         "blr_tolerance": args.blr,
         "run_seconds": t_run,
         "steps_total": len(r.t) - 1,
@@ -127,14 +126,35 @@ PERIODICITY_RUNS = [
 
 #: solver paths compared by ``--paths`` (the first is the reference of the metric differences)
 PATHS = {
-    "old": ["--acceleration", "none", "--predictor", "linear"],
-    "anderson": ["--acceleration", "anderson", "--predictor", "linear"],
-    "anderson+quadratic": ["--acceleration", "anderson", "--predictor", "quadratic"],
-    "quadratic": ["--acceleration", "none", "--predictor", "quadratic"],
+    "old": ["--acceleration", "none", "--predictor", "linear", "--jit", "default"],
+    "anderson": ["--acceleration", "anderson", "--predictor", "linear", "--jit", "default"],
+    "anderson+quadratic": ["--acceleration", "anderson", "--predictor", "quadratic", "--jit", "default"],
+    "quadratic": ["--acceleration", "none", "--predictor", "quadratic", "--jit", "default"],
     "anderson+quadratic+fastjit": ["--acceleration", "anderson", "--predictor", "quadratic", "--jit", "fast"],
-    "anderson+quadratic+blr": ["--acceleration", "anderson", "--predictor", "quadratic", "--blr", "1e-5"],
+    "anderson+quadratic+blr": [
+        "--acceleration",
+        "anderson",
+        "--predictor",
+        "quadratic",
+        "--blr",
+        "1e-5",
+        "--jit",
+        "default",
+    ],
     "new": ["--acceleration", "anderson", "--predictor", "quadratic", "--jit", "fast", "--blr", "1e-5"],
-    "old-q3": ["--acceleration", "none", "--predictor", "linear", "--quadrature-degree", "3"],
+    # the default path of heartpatch run since the fast kernels became the default (exact LU)
+    "current": ["--acceleration", "anderson", "--predictor", "quadratic", "--jit", "fast"],
+    "current+renewal": [
+        "--acceleration",
+        "anderson",
+        "--predictor",
+        "quadratic",
+        "--jit",
+        "fast",
+        "--refresh",
+        "renewal",
+    ],
+    "old-q3": ["--acceleration", "none", "--predictor", "linear", "--quadrature-degree", "3", "--jit", "default"],
 }
 
 
@@ -253,9 +273,12 @@ def main() -> None:
     ap.add_argument("--periodicity-cycles", type=int, default=7)
     ap.add_argument("--skip-speed", action="store_true")
     ap.add_argument("--skip-periodicity", action="store_true")
-    ap.add_argument("--acceleration", default="none", help="worker: numerics.acceleration")
+    ap.add_argument("--acceleration", default="anderson", help="worker: numerics.acceleration")
     ap.add_argument("--predictor", default=None, help="worker: the heartbeat's predictor (default: its default)")
-    ap.add_argument("--jit", default="default", choices=["default", "fast"], help="worker: JIT flags of R and K")
+    ap.add_argument("--jit", default="fast", choices=["default", "fast"], help="worker: numerics.jit")
+    ap.add_argument(
+        "--refresh", default="iterations", choices=["iterations", "renewal"], help="worker: numerics.refresh"
+    )
     ap.add_argument("--blr", type=float, default=0.0, help="worker: MUMPS BLR dropping tolerance (0: exact LU)")
     ap.add_argument("--quadrature-degree", type=int, default=0, help="worker: numerics.quadrature_degree (0: default)")
     ap.add_argument(

@@ -66,7 +66,7 @@ def _imported_roots(path: Path) -> set[str]:
 
 def test_config_is_plain_schemas(graph):
     """config (every TOML schema) imports no finite-element code, so validating a case is cheap and cycle-free."""
-    own = {"heartpatch.config", "heartpatch.config.base", "heartpatch.config.case"}
+    own = {"heartpatch.config", "heartpatch.config.base", "heartpatch.config.case", "heartpatch.config.hashing"}
     for path in (ROOT / "src" / "heartpatch" / "config").glob("*.py"):
         assert not _imported_roots(path) & {"dolfinx", "ufl", "basix", "petsc4py", "mpi4py", "gmsh"}, path.name
     for name in own:

@@ -73,6 +73,7 @@ def test_both_paths_reach_the_same_inflated_state(geometry):
         NewtonOptions(),
         NewtonOptions(acceleration="anderson"),
         NewtonOptions(acceleration="anderson", blr_tolerance=1e-4),
+        NewtonOptions(acceleration="anderson", refresh="renewal"),
     ):
         mech = CardiacMechanics(geometry, neo_hookean, degree=1)
         solver = BorderedNewton(mech, options)
@@ -112,6 +113,47 @@ def test_acceleration_option_round_trips_and_is_validated():
         CaseConfig.model_validate({"numerics": {"acceleration": "gmres"}})
     with pytest.raises(ValueError, match="acceleration"):
         NewtonOptions(acceleration="broyden")
+
+
+def test_jit_and_refresh_options_keep_the_hash_and_are_validated():
+    """The fast kernels and the renewal refresh rule converge to the same state as the paths before them: a case
+    hashes alike with either (earlier results stay cached); unknown values are refused."""
+    from heartpatch.jit import kernel_options
+    from heartpatch.run import case_hash
+
+    default = CaseConfig.model_validate({})
+    assert default.numerics.jit == "fast" and default.numerics.refresh == "iterations"
+    before = CaseConfig.model_validate({"numerics": {"jit": "default", "refresh": "renewal"}})
+    assert CaseConfig.model_validate(before.model_dump(mode="json")).numerics.refresh == "renewal"
+    assert case_hash(default) == case_hash(before)
+    for bad in ({"jit": "O3"}, {"refresh": "sometimes"}):
+        with pytest.raises(ValueError):
+            CaseConfig.model_validate({"numerics": bad})
+    with pytest.raises(ValueError, match="refresh"):
+        NewtonOptions(refresh="always")
+    assert kernel_options("default") is None
+    flags = kernel_options("fast")["cffi_extra_compile_args"]
+    assert "-O3" in flags and "-march=native" not in flags  # the CPU by name: one cache entry per CPU
+    assert "-ffast-math" not in flags and "-ffinite-math-only" not in flags  # NaN/Inf still show a diverged state
+    with pytest.raises(ValueError, match="jit"):
+        kernel_options("native")
+
+
+def test_renewal_rule_measures_the_cost_of_a_refresh(geometry):
+    """refresh_cost = 0: the cost of a refresh in iterations is measured from the solver's own timings (assembly +
+    factorization over residual + back-solve); a given cost is taken as it is."""
+    mech = CardiacMechanics(geometry, neo_hookean, degree=1)
+    solver = BorderedNewton(mech, NewtonOptions(acceleration="anderson", refresh="renewal"))
+    assert solver.refresh_cost() == 20.0  # nothing measured yet
+    inflate(mech, solver, {"LV": 2.0}, steps=3)
+    st = solver.stats
+    expected = ((st.t_jacobian + st.t_factor) / st.factorizations) / (
+        st.t_residual / st.residual_assemblies + st.t_solve / st.back_solves
+    )
+    assert solver.refresh_cost() == pytest.approx(expected)
+    assert solver.refresh_cost() > 1.0  # a refresh costs more than an iteration, even on this small mesh
+    solver.options.refresh_cost = 7.0
+    assert solver.refresh_cost() == 7.0
 
 
 class _FakeMechanics:

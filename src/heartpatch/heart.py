@@ -356,6 +356,7 @@ def build_heart(
         incompressibility=num.incompressibility,
         volumetric=volumetric,
         boundary=support,
+        jit=num.jit,
     )
     options = NewtonOptions(
         rtol=num.rtol,
@@ -365,6 +366,7 @@ def build_heart(
         linear_solver=num.linear_solver,
         acceleration=num.acceleration,
         newton=num.newton,
+        refresh=num.refresh,
     )
     if active_law is not None:
         # the activations as possible multipliers (SPEC 8 activation inverse): S_a is linear in alpha

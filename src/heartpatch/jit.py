@@ -18,7 +18,11 @@ Importing this module (every module that builds forms does) therefore
 
 from __future__ import annotations
 
+import functools
 import os
+import shutil
+import subprocess
+import sysconfig
 import time
 from pathlib import Path
 
@@ -70,6 +74,55 @@ def configure() -> None:
         clear_stale()
     except OSError:  # no cache yet, or not readable: nothing to clear
         pass
+
+
+#: the value-safe parts of -ffast-math (no -ffinite-math-only: a diverged state must still show as NaN/Inf);
+#: reassociation changes the kernels' sums at round-off level only
+_SAFE_FAST_MATH = [
+    "-fno-math-errno",
+    "-fno-trapping-math",
+    "-fassociative-math",
+    "-fno-signed-zeros",
+    "-freciprocal-math",
+]
+
+
+@functools.cache
+def host_march() -> str | None:
+    """The compiler's name for this CPU (what ``-march=native`` means here, e.g. ``"skylake-avx512"``), or None.
+
+    The fast kernels are compiled for it by name rather than with ``-march=native``: FFCx keys its cache by the
+    compile flags, so a cache shared by machines of different CPUs (a cluster's home directory) keeps one kernel
+    per CPU instead of handing one CPU's instructions to another."""
+    cc = (sysconfig.get_config_var("CC") or "cc").split()[0]
+    if shutil.which(cc) is None:
+        return None
+    try:
+        out = subprocess.run(
+            [cc, "-march=native", "-Q", "--help=target"], capture_output=True, text=True, timeout=30
+        ).stdout
+    except (OSError, subprocess.SubprocessError):
+        return None
+    for line in out.splitlines():
+        words = line.split()
+        if len(words) == 2 and words[0] == "-march=" and words[1] != "native":
+            return words[1]
+    return None
+
+
+def kernel_options(kind: str) -> dict | None:
+    """JIT options of the residual and tangent kernels (the assembly hot spots).
+
+    ``"fast"``: -O3 for this CPU (:func:`host_march`) and the value-safe fast-math flags: the tangent assembles in
+    ~0.6x the time with the same converged state (healthy-beat metrics within 9e-10 relative,
+    benchmarks/results/heartbeat_paths.md). ``"default"``: DOLFINx's flags (``-O2 -g0``), returned as None.
+    """
+    if kind == "default":
+        return None
+    if kind != "fast":
+        raise ValueError(f"jit must be 'fast' or 'default' (got {kind!r})")
+    march = host_march()
+    return {"cffi_extra_compile_args": ["-O3", *([f"-march={march}"] if march else []), *_SAFE_FAST_MATH]}
 
 
 configure()

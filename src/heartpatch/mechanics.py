@@ -58,26 +58,10 @@ import ufl
 from mpi4py import MPI
 
 from heartpatch.errors import ConfigError, MissingTagError
+from heartpatch.jit import kernel_options
 
 #: Endocardial surface tag of each cavity.
 CAVITY_TAGS = {"LV": "LV_ENDO", "RV": "RV_ENDO"}
-
-#: JIT options of the residual and tangent kernels (the assembly hot spots); ``None``: DOLFINx's default
-#: (``-O2 -g0``). :data:`FAST_JIT_OPTIONS` is measured in benchmarks/heartbeat.py (``--jit fast``).
-DEFAULT_JIT_OPTIONS: dict | None = None
-#: -O3 for the host CPU and the value-safe parts of -ffast-math (no -ffinite-math-only: a diverged state must
-#: still show as NaN/Inf); reassociation changes the kernels' sums at round-off level only.
-FAST_JIT_OPTIONS = {
-    "cffi_extra_compile_args": [
-        "-O3",
-        "-march=native",
-        "-fno-math-errno",
-        "-fno-trapping-math",
-        "-fassociative-math",
-        "-fno-signed-zeros",
-        "-freciprocal-math",
-    ]
-}
 
 StressFunction = Callable[[ufl.core.expr.Expr], ufl.core.expr.Expr]
 
@@ -251,6 +235,8 @@ class CardiacMechanics:
         ``rho a(u) . v dx`` of a time integrator (SPEC 3 dynamics).
     boundary : heartpatch.boundary.BoundaryConditions, optional
         Robin springs and dashpots, and whether the base is clamped (``None``: the clamped base of SPEC 1).
+    jit : str
+        Compile flags of the residual and tangent kernels, "fast" or "default" (:func:`heartpatch.jit.kernel_options`).
     """
 
     geometry: object
@@ -263,6 +249,7 @@ class CardiacMechanics:
     boundary: object | None = None
     incompressibility: str = "penalty"
     volumetric: object | None = None
+    jit: str = "fast"
     # built in __post_init__
     V: fem.FunctionSpace = field(init=False)
     u: fem.Function = field(init=False)
@@ -341,8 +328,9 @@ class CardiacMechanics:
         self.multiplier = dict(self.pressure)
         w = 1.0 if self.dynamics is None else 1.0 - self.dynamics.alpha_f  # d p_eval / d p_{n+1}
         self.multiplier_load = {c: fem.form(w * f) for c, f in self._G_forms.items()}
-        self.R = fem.form(self.residual_form, jit_options=DEFAULT_JIT_OPTIONS)
-        self.K = fem.form(self.jacobian_form, jit_options=DEFAULT_JIT_OPTIONS)
+        kernels = kernel_options(self.jit)
+        self.R = fem.form(self.residual_form, jit_options=kernels)
+        self.K = fem.form(self.jacobian_form, jit_options=kernels)
         self.G = {c: fem.form(f) for c, f in self._G_forms.items()}
         self.volume_forms = {c: fem.form(f) for c, f in self._volume_eval.items()}
         self.bcs = [self._fixed_base()] if self.boundary is None or self.boundary.clamped_base else []

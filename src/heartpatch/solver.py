@@ -102,10 +102,15 @@ class NewtonOptions:
     refresh_iterations : int
         With acceleration: a solve that needed more iterations than this refreshes ``K`` for the next one
         (a refresh costs ~20 accelerated iterations: it is not worth taking inside a solve that converges).
+    refresh : str
+        With acceleration, when a solve's iterations make the next solve refresh ``K``. "iterations" (default):
+        more than ``refresh_iterations``. "renewal": more than the average cost per solve since the last refresh,
+        that refresh counted as ``refresh_cost`` iterations (the optimal replacement rule when each solve with an
+        ageing tangent costs more than the last: a refresh pays once the current cost exceeds the average).
     refresh_cost : float
-        With acceleration, > 0: instead of ``refresh_iterations``, refresh ``K`` after a solve that needed more
-        iterations than the average cost per solve since the last refresh, that refresh counted as
-        ``refresh_cost`` iterations (assembly + factorization over residual + back-solve: ~20 for the P2 hearts).
+        ``refresh = "renewal"``: the cost of a refresh (assembly + factorization) in iterations (residual +
+        back-solve); 0 (default): measured from this solver's own timings so far (~16 on the coarse P2 heart,
+        ~30 on the default one), 20 before the first refresh.
     stall_ratio : float
         With acceleration: refresh ``K`` inside a solve when ``||R_{k+1}|| / ||R_k||`` exceeds this (or a step
         is rejected, or half of ``max_iterations`` is used).
@@ -145,6 +150,7 @@ class NewtonOptions:
     anderson_depth: int = 5
     refresh_iterations: int = 4
     stall_ratio: float = 0.7
+    refresh: str = "iterations"
     refresh_cost: float = 0.0
     anderson_keep: bool = True
     blr_tolerance: float = 0.0
@@ -157,6 +163,8 @@ class NewtonOptions:
             raise ValueError(f"acceleration must be 'none' or 'anderson' (got {self.acceleration!r})")
         if self.newton not in ("modified", "full"):
             raise ValueError(f"newton must be 'modified' or 'full' (got {self.newton!r})")
+        if self.refresh not in ("iterations", "renewal"):
+            raise ValueError(f"refresh must be 'iterations' or 'renewal' (got {self.refresh!r})")
         if self.line_search not in ("residual", "energy"):
             raise ValueError(f"line_search must be 'residual' or 'energy' (got {self.line_search!r})")
         if self.newton == "full" and self.acceleration != "none":
@@ -374,6 +382,17 @@ class BorderedNewton:
         self.stats.accelerated_steps += 1
         return new_previous, step_p
 
+    def refresh_cost(self) -> float:
+        """The cost of a tangent refresh in iterations: ``refresh_cost``, or measured (:class:`NewtonOptions`)."""
+        if self.options.refresh_cost > 0:
+            return self.options.refresh_cost
+        st = self.stats
+        if st.factorizations == 0 or st.residual_assemblies == 0 or st.back_solves == 0:
+            return 20.0
+        refresh = (st.t_jacobian + st.t_factor) / st.factorizations
+        iteration = st.t_residual / st.residual_assemblies + st.t_solve / st.back_solves
+        return refresh / max(iteration, 1e-12)
+
     def _load_scale(self) -> float:
         """Norm of the load vector of 1 kPa on every endocardium: the residual's natural scale."""
         if self._scale is None:
@@ -545,10 +564,10 @@ class BorderedNewton:
         self._renewal[1] += it
         if accelerate and self._have_jacobian:
             n, total = self._renewal
-            if o.refresh_cost > 0:
+            if o.refresh == "renewal":
                 # renewal rule: refresh once a solve costs more than the average per solve since the last
                 # refresh, the refresh itself counted as refresh_cost iterations
-                if it > (o.refresh_cost + total) / n:
+                if it > (self.refresh_cost() + total) / n:
                     self._have_jacobian = False
             elif it > o.refresh_iterations:
                 self._have_jacobian = False  # the tangent has aged: a fresh one for the next solve

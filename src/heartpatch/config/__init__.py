@@ -7,8 +7,9 @@ closest valid one ("did you mean 'b_ff'?").
 
 ``base``  the machinery: :class:`Section`, :func:`validate`, :func:`closest`, :func:`read_toml`,
           :func:`read_toml_text`
-``case``  every section of a case file and :class:`CaseConfig`, :func:`load_case`, :func:`with_overrides`, the
-          keys the hashes leave out at their neutral value (:data:`HASH_NEUTRAL`) or hash as one value (:data:`HASH_AS`)
+``case``  every section of a case file and :class:`CaseConfig`, :func:`load_case`, :func:`with_overrides`
+``hashing`` the keys the hashes leave out at their neutral value (:data:`HASH_NEUTRAL`) or hash as one value
+          (:data:`HASH_AS`): :func:`without_neutral_keys`
 
 Units are those of the solver unless a key says otherwise: mm, s, kPa; ``*_mmHg`` and ``*_mL`` keys are
 converted on use. Nothing here imports finite-element code.
@@ -30,8 +31,6 @@ from heartpatch.config.case import (
     CirculationConfig,
     FiberConfig,
     GeometryConfig,
-    HASH_AS,
-    HASH_NEUTRAL,
     HeartbeatConfig,
     InfarctConfig,
     InfarctSpec,
@@ -43,8 +42,8 @@ from heartpatch.config.case import (
     SpringConfig,
     load_case,
     with_overrides,
-    without_neutral_keys,
 )
+from heartpatch.config.hashing import HASH_AS, HASH_NEUTRAL, without_neutral_keys
 
 __all__ = [
     "Section",

@@ -7,7 +7,6 @@ otherwise: mm, s, kPa; ``*_mmHg`` and ``*_mL`` keys are converted on use.
 
 from __future__ import annotations
 
-import copy
 from pathlib import Path
 from typing import Any, Literal
 
@@ -211,6 +210,14 @@ class NumericsConfig(Section):
     incompressibility: Literal["penalty", "mixed"] = "penalty"
     #: "modified": tangent kept across iterations and solves; "full": a fresh tangent every iteration (quadratic)
     newton: Literal["modified", "full"] = "modified"
+    #: compile flags of the residual and tangent kernels: "fast" (default; -O3 for this CPU and the value-safe
+    #: fast-math flags: the tangent in ~0.6x the time, the same converged state) or "default" (DOLFINx's -O2, the
+    #: path before). Hashed as "default" (:data:`HASH_AS`).
+    jit: Literal["fast", "default"] = "fast"
+    #: with acceleration, when the tangent is refreshed: "iterations" (after a solve of more than 4 iterations) or
+    #: "renewal" (once a solve costs more than the average since the last refresh, the refresh's measured cost
+    #: included). Either converges to the same state: hashed as "iterations" (:data:`HASH_AS`).
+    refresh: Literal["iterations", "renewal"] = "iterations"
 
     @model_validator(mode="after")
     def _mixed_needs_p2(self):
@@ -521,60 +528,6 @@ class CaseConfig(Section):
         if not v or any(ch in v for ch in "/\\"):
             raise ValueError("name must be a non-empty string without path separators")
         return v
-
-
-#: Case keys added after results were computed, with the value that means "as before" (the code path that existed
-#: then): a case that leaves such a key at that value hashes as it did before the key existed (the run's case hash
-#: and the study's cache key), so the studies and calibrations computed before stay cached. A path to a whole
-#: section maps to its default table.
-HASH_NEUTRAL: dict[tuple[str, ...], object] = {
-    # user meshes in other layouts and units, landmarks given in the case (issue 16)
-    ("geometry", "boundary_path"): None,
-    ("geometry", "units"): "mm",
-    ("geometry", "landmarks"): None,
-    # fibres from a file (issue 16): the rule-based fibres of SPEC 2
-    ("fibers", "source"): "rule",
-    ("fibers", "path"): None,
-    ("fibers", "sheet_path"): None,
-    # a transmural patch's fibres at any helix angle (issue 17): the named orientations of SPEC 5
-    ("patch", "fiber_angle"): None,
-    # the volumetric penalty in pure displacement and modified Newton (issue 18)
-    ("numerics", "incompressibility"): "penalty",
-    ("numerics", "newton"): "modified",
-    # how the heart is held: the paper's clamped base and no springs (issue 16)
-    ("boundary",): BoundaryConfig().model_dump(mode="json"),
-}
-
-
-#: Solver choices that do not change the converged state (the same solution within the Newton tolerance): hashed as
-#: the value given here whatever the case says, so the results of either path serve each other and the results
-#: computed before the default changed stay valid. Anderson-accelerated modified Newton reproduces plain modified
-#: Newton's healthy-beat metrics to 9e-10 relative (benchmarks/results/heartbeat_paths.md, issue 13).
-HASH_AS: dict[tuple[str, ...], object] = {("numerics", "acceleration"): "none"}
-
-
-def _table_of(data: dict, path: tuple[str, ...]) -> tuple[dict | None, str]:
-    """The table of a dumped case that holds the key ``path[-1]`` (None if a parent is missing), and that key."""
-    *parents, key = path
-    table = data
-    for k in parents:
-        table = table.get(k) if isinstance(table, dict) else None
-    return (table if isinstance(table, dict) else None), key
-
-
-def without_neutral_keys(data: dict) -> dict:
-    """A case as dumped (``model_dump(mode="json")``) without the :data:`HASH_NEUTRAL` keys at their neutral value,
-    and with the :data:`HASH_AS` keys at their hashed value (a copy; ``data`` is not changed)."""
-    data = copy.deepcopy(data)
-    for path, value in HASH_AS.items():
-        table, key = _table_of(data, path)
-        if table is not None and key in table:
-            table[key] = value
-    for path, neutral in HASH_NEUTRAL.items():
-        table, key = _table_of(data, path)
-        if table is not None and key in table and table[key] == neutral:
-            del table[key]
-    return data
 
 
 def load_case(path: str | Path) -> CaseConfig:

@@ -1,0 +1,73 @@
+"""Which case keys the hashes see: keys added after results were computed, and solver choices of one converged state.
+
+A run's case hash and a study's cache key hash the case as dumped (``model_dump(mode="json")``) through
+:func:`without_neutral_keys`, so adding a key or a solver path does not invalidate every cached study and
+calibration (tests/test_checkpoint.py pins two hashes).
+"""
+
+from __future__ import annotations
+
+import copy
+
+from heartpatch.config.case import BoundaryConfig
+
+#: Case keys added after results were computed, with the value that means "as before" (the code path that existed
+#: then): a case that leaves such a key at that value hashes as it did before the key existed (the run's case hash
+#: and the study's cache key), so the studies and calibrations computed before stay cached. A path to a whole
+#: section maps to its default table.
+HASH_NEUTRAL: dict[tuple[str, ...], object] = {
+    # user meshes in other layouts and units, landmarks given in the case (issue 16)
+    ("geometry", "boundary_path"): None,
+    ("geometry", "units"): "mm",
+    ("geometry", "landmarks"): None,
+    # fibres from a file (issue 16): the rule-based fibres of SPEC 2
+    ("fibers", "source"): "rule",
+    ("fibers", "path"): None,
+    ("fibers", "sheet_path"): None,
+    # a transmural patch's fibres at any helix angle (issue 17): the named orientations of SPEC 5
+    ("patch", "fiber_angle"): None,
+    # the volumetric penalty in pure displacement and modified Newton (issue 18)
+    ("numerics", "incompressibility"): "penalty",
+    ("numerics", "newton"): "modified",
+    # solver paths of the same converged state (issue 13; also in HASH_AS)
+    ("numerics", "jit"): "default",
+    ("numerics", "refresh"): "iterations",
+    # how the heart is held: the paper's clamped base and no springs (issue 16)
+    ("boundary",): BoundaryConfig().model_dump(mode="json"),
+}
+
+
+#: Solver choices that do not change the converged state (the same solution within the Newton tolerance): hashed as
+#: the value given here whatever the case says, so the results of either path serve each other and the results
+#: computed before the default changed stay valid. Anderson-accelerated modified Newton reproduces plain modified
+#: Newton's healthy-beat metrics to 9e-10 relative, and so do the fast kernels (benchmarks/results/heartbeat_paths.md,
+#: issue 13).
+HASH_AS: dict[tuple[str, ...], object] = {
+    ("numerics", "acceleration"): "none",
+    ("numerics", "jit"): "default",
+    ("numerics", "refresh"): "iterations",
+}
+
+
+def _table_of(data: dict, path: tuple[str, ...]) -> tuple[dict | None, str]:
+    """The table of a dumped case that holds the key ``path[-1]`` (None if a parent is missing), and that key."""
+    *parents, key = path
+    table = data
+    for k in parents:
+        table = table.get(k) if isinstance(table, dict) else None
+    return (table if isinstance(table, dict) else None), key
+
+
+def without_neutral_keys(data: dict) -> dict:
+    """A case as dumped (``model_dump(mode="json")``) without the :data:`HASH_NEUTRAL` keys at their neutral value,
+    and with the :data:`HASH_AS` keys at their hashed value (a copy; ``data`` is not changed)."""
+    data = copy.deepcopy(data)
+    for path, value in HASH_AS.items():
+        table, key = _table_of(data, path)
+        if table is not None and key in table:
+            table[key] = value
+    for path, neutral in HASH_NEUTRAL.items():
+        table, key = _table_of(data, path)
+        if table is not None and key in table and table[key] == neutral:
+            del table[key]
+    return data
