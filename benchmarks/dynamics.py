@@ -53,6 +53,7 @@ def both_modes_study(resolution: str, variants: list[str], dynamic_cycles: int, 
     text = PAPER.read_text()
     data = tomllib.loads(text)
     data.setdefault("presets", {})["quasistatic"] = {"geometry": {"resolution": resolution}}
+    data["base"]["heartbeat"]["mode"] = "quasistatic"  # the paper study's own default is dynamic since 2026-12-17
     for name in variants:
         v = data["variants"][name]
         ref = v.get("reference")
@@ -62,7 +63,8 @@ def both_modes_study(resolution: str, variants: list[str], dynamic_cycles: int, 
             "extends": name,
             "start_from": name,
             **({"reference": dynamic_name(ref)} if ref else {}),
-            "heartbeat": {"mode": "dynamic", "max_cycles": dynamic_cycles}
+            # from the quasi-static variant's state (start_from): no lead-in of their own
+            "heartbeat": {"mode": "dynamic", "lead_in": "none", "max_cycles": dynamic_cycles}
             | ({} if rho_inf is None else {"rho_inf": rho_inf}),
         }
     return parse_study(data, source=str(PAPER), root=PAPER.parent, preset="quasistatic", text=text)

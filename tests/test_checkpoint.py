@@ -150,3 +150,50 @@ def test_new_case_keys_at_their_neutral_value_keep_the_computed_hashes():
 
     for what, (data, expected) in PINNED_HASHES.items():
         assert case_hash(CaseConfig.model_validate(data)) == expected, what
+
+
+def test_a_quasi_static_case_hashes_the_dynamic_keys_it_does_not_use_as_before():
+    """rho and rho_inf act only in dynamic runs: a quasi-static case hashes as it did when rho_inf defaulted to 0.8
+    (its results stay cached), while a dynamic case hashes the spectral radius it really runs with."""
+    from heartpatch.config import CaseConfig
+    from heartpatch.run import case_hash
+
+    def h(**heartbeat):
+        return case_hash(CaseConfig.model_validate({"heartbeat": heartbeat}))
+
+    assert CaseConfig().heartbeat.rho_inf == 0.0
+    assert h() == h(rho_inf=0.8) == h(rho_inf=0.3, rho=2e-6) == PINNED_HASHES["default"][1]
+    assert h(mode="dynamic") != h(mode="dynamic", rho_inf=0.8) != h()
+    assert h(mode="dynamic", rho_inf=0.0) == h(mode="dynamic")
+
+
+def test_a_dynamic_case_starts_from_its_quasi_static_lead_in(tmp_path):
+    """heartbeat.lead_in = "quasistatic" (the default): a dynamic case not started from a checkpoint first runs
+    its quasi-static twin to the end of its cycles in out/lead_in and beats from that state; a re-run resumes the
+    dynamic run itself without computing the lead-in again; lead_in = "none" starts from rest."""
+    from _cases import FAST_BEATS, tiny_case
+
+    from heartpatch.config import load_case
+    from heartpatch.run import LEAD_IN, run_case
+
+    def case(**heartbeat):
+        path = tmp_path / f"case_{len(list(tmp_path.glob('case_*')))}.toml"
+        path.write_text(tiny_case(heartbeat={**FAST_BEATS, "mode": "dynamic", **heartbeat}))
+        return load_case(path)
+
+    out = tmp_path / "run"
+    summary = run_case(case(), out)
+    lead = out / LEAD_IN
+    assert (lead / "checkpoint.npz").is_file() and summary["lead_in"]["cycles"] == 1
+    assert json.loads((lead / "metrics.json").read_text())["provenance"]["config"]["heartbeat"]["mode"] == "quasistatic"
+    first = np.genfromtxt(out / "traces.csv", delimiter=",", names=True)
+    end_of_lead = np.genfromtxt(lead / "traces.csv", delimiter=",", names=True)
+    for c in ("V_LV_mL", "V_RV_mL"):  # the dynamic beat starts where the quasi-static lead-in ended
+        assert abs(first[c][0] - end_of_lead[c][-1]) < 1e-6
+        assert abs(first[c][0] - end_of_lead[c][0]) > 1e-3  # ... not from rest
+    stamp = (lead / "metrics.json").stat().st_mtime_ns
+    again = run_case(case(), out)
+    assert (lead / "metrics.json").stat().st_mtime_ns == stamp and again["metrics"] == summary["metrics"]
+    plain = tmp_path / "plain"
+    run_case(case(lead_in="none"), plain)
+    assert not (plain / LEAD_IN).exists()

@@ -352,6 +352,10 @@ def test_paper_presets():
             assert v.config["circulation"]["parameters"] == cal.circulation
     for v in default.variants.values():
         assert (v.config["geometry"]["resolution"], v.config["numerics"]["degree"]) == ("default", 2)
+        # the paper's dynamic problem (issue 14 item 5), from the quasi-static lead-in or the healthy heart's state
+        assert v.config["heartbeat"]["mode"] == "dynamic" and v.config["heartbeat"]["lead_in"] == "quasistatic"
+    for v in [*quick.variants.values(), *load_study("paper", preset="smoke").variants.values()]:
+        assert v.config["heartbeat"]["mode"] == "quasistatic"
     for v in quick.variants.values():
         assert (v.config["geometry"]["resolution"], v.config["numerics"]["degree"]) == ("coarse", 2)
         assert v.config["heartbeat"]["max_cycles"] < default.variants[v.name].config["heartbeat"]["max_cycles"]

@@ -118,11 +118,13 @@ class GeneralizedAlpha:
     rho : float
         Density, kg/mm^3 (SPEC 3: 1.055e-6); ``rho * a`` is then in kPa/mm.
     rho_inf : float
-        High-frequency spectral radius in [0, 1] (1: no numerical dissipation).
+        High-frequency spectral radius in [0, 1] (1: no numerical dissipation; 0, the default: the highest
+        frequencies damped in one step, ``alpha_m = -1, alpha_f = 0``; on the coupled heart 0.8 rings through the
+        valves and drifts off the periodic state, benchmarks/results/dynamics_rho_inf_coarse.md).
     """
 
     rho: float = 1.055e-6
-    rho_inf: float = 0.8
+    rho_inf: float = 0.0
 
     def __post_init__(self):
         r = self.rho_inf

@@ -27,7 +27,7 @@ import numpy as np
 from mpi4py import MPI
 
 import heartpatch
-from heartpatch.config import CaseConfig, without_neutral_keys
+from heartpatch.config import CaseConfig, with_overrides, without_neutral_keys
 from heartpatch.errors import ConfigError, SolverError
 from heartpatch.heart import (
     HeartModel,
@@ -236,16 +236,53 @@ def run_case(
     lambda_f, active stress at ``heartbeat.output_times`` of the last cycle) and ``checkpoint.npz`` (end of the
     last finished cycle).
 
-    ``restart``: start from another run's checkpoint (e.g. a periodic healthy beat). ``resume``: if ``out``
+    ``restart``: start from another run's checkpoint (e.g. a periodic healthy beat); without one, a dynamic case
+    with ``heartbeat.lead_in = "quasistatic"`` starts from its quasi-static twin's periodic state, computed first in
+    ``out/lead_in`` (:func:`quasistatic_lead_in`). ``resume``: if ``out``
     already holds a checkpoint of this same case (same :func:`case_hash`), continue it: a run killed at any
     point loses at most the cycle in progress. ``progress(k, t, phase)`` is called after every step (cycle index
     ``k`` from 0, time ``t`` in s, phase label), e.g. by the study runner for its progress display.
     """
+    if restart is None and needs_lead_in(cfg, out, resume):
+        restart = quasistatic_lead_in(cfg, out, comm, progress)
     run = prepare_run(cfg, out, comm, restart=restart, resume=resume)
     beat(run, progress)
     result = collect(run)
+    lead_in = Path(out) / LEAD_IN / "metrics.json"
+    if cfg.heartbeat.mode == "dynamic" and lead_in.is_file():
+        lead = json.loads(lead_in.read_text())
+        keys = ("cycles", "periodic", "periodicity_errors", "seconds_per_cycle")
+        result.summary["lead_in"] = {"directory": LEAD_IN, **{k: lead.get(k) for k in keys}}
     write(run, result)
     return result.summary
+
+
+#: the subdirectory of a dynamic run that holds its quasi-static lead-in (``heartbeat.lead_in``)
+LEAD_IN = "lead_in"
+
+
+def needs_lead_in(cfg: CaseConfig, out: str | Path, resume: bool = True) -> bool:
+    """A dynamic case with ``lead_in = "quasistatic"`` that does not continue its own checkpoint in ``out``."""
+    hbc = cfg.heartbeat
+    if hbc.mode != "dynamic" or hbc.lead_in != "quasistatic":
+        return False
+    own = RunDirectory(out).checkpoint_state().get("case_hash") if resume else None
+    return own != case_hash(cfg)
+
+
+def quasistatic_lead_in(cfg: CaseConfig, out: str | Path, comm=MPI.COMM_WORLD, progress=None) -> Path:
+    """The quasi-static twin of a dynamic case to its periodic state in ``out/lead_in`` (resumed if killed):
+    the start of the dynamic beats (SPEC 3 dynamics from the quasi-static periodic state, the wall at rest;
+    :meth:`heartpatch.heartbeat.CoupledHeartbeat.load`). Returns its checkpoint."""
+    twin = with_overrides(cfg, {"heartbeat.mode": "quasistatic"}, "heartbeat.lead_in")
+
+    def lead_progress(k, t, phase):
+        if progress is not None:
+            progress(k, t, f"quasi-static lead-in, {phase}")
+
+    rank_console(comm).print(f"{cfg.name}: quasi-static lead-in to the periodic state in {Path(out) / LEAD_IN}")
+    run_case(twin, Path(out) / LEAD_IN, comm, resume=True, progress=lead_progress)
+    return Path(out) / LEAD_IN / "checkpoint.npz"
 
 
 @dataclass

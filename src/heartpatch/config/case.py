@@ -281,10 +281,22 @@ class HeartbeatConfig(Section):
 
     mode: Literal["quasistatic", "dynamic"] = "quasistatic"
     rho: float = Field(1.055e-6, gt=0, description="density, kg/mm^3")
-    rho_inf: float = Field(0.8, ge=0, le=1, description="generalized-alpha spectral radius")
+    rho_inf: float = Field(
+        0.0,
+        ge=0,
+        le=1,
+        description="generalized-alpha spectral radius (0: the default since 2026-12-17; 0.8, the value before, "
+        "rings through the valves on the coupled heart: benchmarks/results/dynamics_rho_inf_coarse.md)",
+    )
     dt_active: float = Field(5e-3, gt=0, le=0.1, description="s, during contraction/relaxation")
     dt_passive: float = Field(2e-2, gt=0, le=0.2, description="s, during diastolic filling")
     dt_min: float = Field(2.5e-4, gt=0, description="s, smallest step of the automatic cut-back")
+    lead_in: Literal["quasistatic", "none"] = Field(
+        "quasistatic",
+        description="dynamic runs not started from a checkpoint: first the same case quasi-static to its periodic "
+        "state (PV prefit, corrected 0D; in <out>/lead_in), the dynamic beats then start from it with the wall at "
+        "rest; 'none': from rest (the closed loop relaxes over tens of cycles without the prefit)",
+    )
     max_cycles: int = Field(6, ge=1, le=100)
     min_cycles: int = Field(1, ge=1, le=100)
     periodicity_tol: float = Field(1e-3, gt=0, lt=1)

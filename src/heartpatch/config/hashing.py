@@ -32,6 +32,8 @@ HASH_NEUTRAL: dict[tuple[str, ...], object] = {
     # solver paths of the same converged state (issue 13; also in HASH_AS)
     ("numerics", "jit"): "default",
     ("numerics", "refresh"): "iterations",
+    # a dynamic run from rest without a quasi-static lead-in (issue 14 item 5; quasi-static runs: HASH_AS_QUASISTATIC)
+    ("heartbeat", "lead_in"): "none",
     # how the heart is held: the paper's clamped base and no springs (issue 16)
     ("boundary",): BoundaryConfig().model_dump(mode="json"),
 }
@@ -49,6 +51,16 @@ HASH_AS: dict[tuple[str, ...], object] = {
 }
 
 
+#: Keys a quasi-static run does not use (rho = 0 there): in a case with ``heartbeat.mode = "quasistatic"`` they are
+#: hashed as the value given here (the default when the quasi-static results were computed) whatever the case says,
+#: so a change of the dynamic default (rho_inf 0.8 -> 0.0, 2026-12-17) leaves every quasi-static hash as it was.
+HASH_AS_QUASISTATIC: dict[tuple[str, ...], object] = {
+    ("heartbeat", "rho"): 1.055e-6,
+    ("heartbeat", "rho_inf"): 0.8,
+    ("heartbeat", "lead_in"): "none",
+}
+
+
 def _table_of(data: dict, path: tuple[str, ...]) -> tuple[dict | None, str]:
     """The table of a dumped case that holds the key ``path[-1]`` (None if a parent is missing), and that key."""
     *parents, key = path
@@ -60,9 +72,11 @@ def _table_of(data: dict, path: tuple[str, ...]) -> tuple[dict | None, str]:
 
 def without_neutral_keys(data: dict) -> dict:
     """A case as dumped (``model_dump(mode="json")``) without the :data:`HASH_NEUTRAL` keys at their neutral value,
-    and with the :data:`HASH_AS` keys at their hashed value (a copy; ``data`` is not changed)."""
+    and with the :data:`HASH_AS` keys (and in a quasi-static case the :data:`HASH_AS_QUASISTATIC` ones) at their
+    hashed value (a copy; ``data`` is not changed)."""
     data = copy.deepcopy(data)
-    for path, value in HASH_AS.items():
+    quasistatic = (data.get("heartbeat") or {}).get("mode", "quasistatic") == "quasistatic"
+    for path, value in [*HASH_AS.items(), *(HASH_AS_QUASISTATIC.items() if quasistatic else ())]:
         table, key = _table_of(data, path)
         if table is not None and key in table:
             table[key] = value
