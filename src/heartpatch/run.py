@@ -569,6 +569,7 @@ def write(run: RunState, result: RunResult) -> None:
         rd.write_pv_loops(result.traces, result.last_cycle, title=run.cfg.name)
         rd.write_metrics(result.summary)
         rd.clear_failure()  # an earlier attempt's failure, now superseded
+    run.comm.barrier()  # every rank returns once the files exist (callers read traces.csv on every rank)
     for c in ("LV", "RV"):
         m = result.summary["metrics"][c]
         run.console.print(

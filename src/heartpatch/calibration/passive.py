@@ -478,6 +478,9 @@ def run_passive_calibration(
             lines.append(",".join(f"{v:.8g}" for v in vals + [target_V[i]]))
         atomic_write_text(out / "klotz_fit.csv", "\n".join(lines) + "\n")
         plot_passive_fit(fit, out / "klotz_fit.png")
+    # every rank returns once the files exist: `calibrate paper` reads passive.json next on every rank (without
+    # this barrier rank 1 read it before rank 0 had written it and left rank 0 waiting in the next collective)
+    comm.Barrier()
     prm = fit.parameters
     console.print(
         f"linear_scale = {prm.linear_scale:.5g}, rv_scale = {prm.rv_scale:.5g}, exponential_scale = "
