@@ -79,6 +79,18 @@ for _module in COMMANDS.values():
     _module.register(app)
 
 
+def _exit_all_ranks(code: int) -> None:
+    """Exit with ``code``; under MPI with more than one rank, abort every rank: an error on one rank alone (a file
+    it read before another rank wrote it) would otherwise leave the others waiting in their next collective."""
+    from mpi4py import MPI
+
+    if MPI.COMM_WORLD.size > 1:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        MPI.COMM_WORLD.Abort(code)
+    sys.exit(code)
+
+
 def run() -> None:
     """Entry point of the ``heartpatch`` program: user errors become one line and an exit code."""
     try:
@@ -88,7 +100,7 @@ def run() -> None:
         if _DEBUG["on"] or "--debug" in sys.argv:
             traceback.print_exc(file=sys.stderr)
         typer.secho(f"error: {message}", fg="red", err=True)
-        sys.exit(code)
+        _exit_all_ranks(code)
     except Exception as exc:
         # usage errors of the command-line parser (typer vendors its own click)
         if hasattr(exc, "show") and hasattr(exc, "exit_code"):
