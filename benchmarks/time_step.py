@@ -1,0 +1,194 @@
+"""Benchmark: the time-discretisation error of the heartbeat (the phase steps ``dt_active`` / ``dt_passive``).
+
+Every run beats the calibrated healthy heart of ``--resolution`` once from the same state (``--start``: a periodic
+checkpoint of that heart; the default runs it first, quasi-static to periodicity with today's steps, in
+``--out``/start), with the steps scaled by each ``--factors`` entry (1 = today's 5 ms / 20 ms). Same start, same
+beat: the differences between the runs are the time-discretisation error alone (no periodicity part). For each
+metric (LV and RV EDV, ESV, SV, EF, SW, peak pressure) it records the value per step size, the observed order
+``p = log2(|m(2h) - m(h)| / |m(h) - m(h/2)|)`` where three factors halve, and the Richardson estimate of the error
+of each step size against the extrapolated value. Written to ``benchmarks/results/time_step_<resolution>.{json,md}``.
+
+    python benchmarks/time_step.py --resolution coarse --out results/time_step_coarse [--factors 0.5,1,2]
+    python benchmarks/time_step.py --start results/x/variants/healthy/checkpoint.npz --out results/ts
+
+This is the evidence for changing the steps: a coarser step is acceptable where its error is below what the study
+resolves (the speed issue asks for every healthy metric within 1e-4 relative of today's path).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _common  # noqa: E402
+
+from heartpatch.calibration import default_calibration_dir  # noqa: E402
+from heartpatch.config import load_case  # noqa: E402
+from heartpatch.config.base import read_toml  # noqa: E402
+from heartpatch.calibration.store import toml_dumps  # noqa: E402
+
+METRICS = ("edv_ml", "esv_ml", "sv_ml", "ef", "sw_j", "p_peak_mmhg")
+HEARTPATCH = str(Path(sys.executable).with_name("heartpatch"))
+
+
+def case_file(resolution: str, factor: float | None, cycles: int, path: Path) -> Path:
+    """The calibrated healthy case of ``resolution`` with its steps times ``factor`` (None: today's steps,
+    until periodic), written to ``path`` (the activation table by absolute path)."""
+    source = default_calibration_dir(resolution) / "healthy.toml"
+    data = read_toml(source)
+    data["activation"]["table"] = str((source.parent / data["activation"]["table"]).resolve())
+    hb = data.setdefault("heartbeat", {})
+    cfg = load_case(source)
+    if factor is not None:
+        hb.update(
+            dt_active=cfg.heartbeat.dt_active * factor,
+            dt_passive=cfg.heartbeat.dt_passive * factor,
+            dt_min=min(cfg.heartbeat.dt_min, cfg.heartbeat.dt_active * factor),
+            max_cycles=cycles,
+            min_cycles=cycles,
+            accelerate=False,
+            output_times=[0.2],
+        )
+    data["geometry"]["resolution"] = resolution
+    data["name"] = f"healthy_dt_x{factor}" if factor is not None else "healthy_start"
+    path.write_text(toml_dumps(data))
+    return path
+
+
+def run(case: Path, out: Path, restart: Path | None) -> subprocess.Popen:
+    cmd = [HEARTPATCH, "run", str(case), "--out", str(out)] + (["--restart", str(restart)] if restart else [])
+    env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1")
+    log = open(f"{out}.log", "w")  # noqa: SIM115 (closed with the process)
+    return subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT)
+
+
+def richardson(values: dict[float, float]) -> dict:
+    """Observed order and extrapolated value from the three smallest factors that halve (h/2, h, 2h)."""
+    f = sorted(values)
+    for a, b, c in zip(f, f[1:], f[2:], strict=False):
+        if math.isclose(b, 2 * a) and math.isclose(c, 2 * b):
+            d1, d2 = values[b] - values[a], values[c] - values[b]
+            if d1 == 0 or d2 == 0 or d1 * d2 < 0:
+                return {"order": None, "extrapolated": None}
+            p = math.log2(d2 / d1)
+            return {"order": p, "extrapolated": values[a] - d1 / (2**p - 1)}
+    return {"order": None, "extrapolated": None}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--resolution", default="coarse")
+    ap.add_argument("--factors", default="0.5,1,2", help="multipliers of today's dt_active and dt_passive")
+    ap.add_argument("--cycles", type=int, default=1, help="beats of each run from the start state")
+    ap.add_argument("--start", type=Path, help="periodic checkpoint of the calibrated healthy heart")
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--jobs", type=int, default=2, help="runs at a time (1 rank each)")
+    ap.add_argument("--remark", action="append", default=[])
+    args = ap.parse_args()
+    args.out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    start = args.start
+    if start is None:
+        start_dir = args.out / "start"
+        if not (start_dir / "metrics.json").is_file():
+            p = run(case_file(args.resolution, None, 0, args.out / "start.toml"), start_dir, None)
+            if p.wait() != 0:
+                raise SystemExit(f"the start run failed: see {start_dir}.log")
+        start = start_dir / "checkpoint.npz"
+    factors = [float(x) for x in args.factors.split(",")]
+    todo = []
+    for fct in factors:
+        out = args.out / f"dt_x{fct:g}"
+        if not (out / "metrics.json").is_file():
+            todo.append((fct, case_file(args.resolution, fct, args.cycles, args.out / f"dt_x{fct:g}.toml"), out))
+    running: list = []
+    while todo or running:
+        while todo and len(running) < args.jobs:
+            fct, case, out = todo.pop(0)
+            running.append((fct, run(case, out, start)))
+        time.sleep(1.0)
+        for item in list(running):
+            if item[1].poll() is not None:
+                running.remove(item)
+                if item[1].returncode != 0:
+                    raise SystemExit(f"the run with factor {item[0]} failed: see {args.out}/dt_x{item[0]:g}.log")
+    runs = {}
+    for fct in factors:
+        m = json.loads((args.out / f"dt_x{fct:g}" / "metrics.json").read_text())
+        st = m["solver"]
+        runs[fct] = {
+            "dt_active_s": m["provenance"]["config"]["heartbeat"]["dt_active"],
+            "steps": m["steps_last_cycle"],
+            "seconds_per_beat": sum(m["seconds_per_cycle"]) / len(m["seconds_per_cycle"]),
+            "newton_iterations_per_step": m["newton_iterations_per_step_last_cycle"],
+            "factorizations": st["factorizations"],
+            "metrics": {c: {k: m["metrics"][c][k] for k in METRICS} for c in ("LV", "RV")},
+        }
+    ref = runs[min(factors)]["metrics"]
+    analysis = {}
+    for c in ("LV", "RV"):
+        for k in METRICS:
+            values = {f: runs[f]["metrics"][c][k] for f in factors}
+            r = richardson(values)
+            ex = r["extrapolated"]
+            analysis[f"{c} {k}"] = {
+                **r,
+                "relative_difference_to_finest": {f: (v - ref[c][k]) / ref[c][k] for f, v in values.items()},
+                "relative_error_estimate": None if ex is None else {f: (v - ex) / ex for f, v in values.items()},
+            }
+    data = {
+        "benchmark": "time-step error of the heartbeat",
+        "resolution": args.resolution,
+        "machine": _common.machine(),
+        "commit": _common.commit(),
+        "remarks": args.remark,
+        "start": str(start),
+        "seconds": time.perf_counter() - t0,
+        "runs": {f"{f:g}": r for f, r in runs.items()},
+        "analysis": analysis,
+    }
+    _common.write(f"time_step_{args.resolution}", data, to_markdown(data, factors))
+
+
+def to_markdown(data: dict, factors: list[float]) -> str:
+    lines = [
+        f"# Time-step error of the heartbeat ({data['resolution']} calibrated healthy heart, quasi-static)\n",
+        f"machine: {data['machine']}; commit {data['commit']}\n",
+        *(f"remark: {r}\n" for r in data["remarks"]),
+        f"Every run beats once from the same periodic state ({data['start']}); factor 1 = today's steps "
+        "(dt_active 5 ms, dt_passive 20 ms). Differences are the time-discretisation error alone.\n",
+        "| factor | dt_active ms | steps/beat | s per beat | Newton its/step | factorizations |",
+        "|---|---|---|---|---|---|",
+    ]
+    for f in factors:
+        r = data["runs"][f"{f:g}"]
+        lines.append(
+            f"| {f:g} | {1e3 * r['dt_active_s']:.3g} | {r['steps']} | {r['seconds_per_beat']:.1f} | "
+            f"{r['newton_iterations_per_step']:.2f} | {r['factorizations']} |"
+        )
+    head = " | ".join(f"x{f:g}" for f in factors)
+    lines += [
+        "",
+        f"| metric | {head} | observed order | rel. error estimate {head} |",
+        "|---|" + "---|" * (2 * len(factors) + 1),
+    ]
+    for name, a in data["analysis"].items():
+        c, k = name.split()
+        vals = " | ".join(f"{data['runs'][f'{f:g}']['metrics'][c][k]:.6g}" for f in factors)
+        est = a["relative_error_estimate"]
+        errs = " | ".join("-" if est is None else f"{est[f]:+.1e}" for f in factors)
+        order = "-" if a["order"] is None else f"{a['order']:.2f}"
+        lines.append(f"| {name} | {vals} | {order} | {errs} |")
+    lines.append(f"\nwall time {data['seconds']:.0f} s")
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    main()
