@@ -268,6 +268,7 @@ def run_paper_calibration(
     record = _record(cfg, targets, passive, passive_dir, design, entry, k_best, history, command, t_start)
     if comm.rank == 0:
         _write_calibration(out, out / f"design_{k_best}", cfg, design, passive, record)
+    comm.Barrier()  # every rank returns once the files exist (--store copies them next)
     console.print(f"wrote {out}/calibration.json, activation.csv, material.toml, healthy.toml (design {k_best})")
     return record
 

@@ -191,7 +191,11 @@ def register(app: typer.Typer) -> None:
         )
         run_paper_calibration(cfg, out, passive, max_runs=max_runs, max_cycles=max_cycles, warm=warm, command=cmd)
         if store:
-            dest = store_paper_calibration(out)
-            typer.echo(f"stored as the default calibration of resolution '{cfg.geometry.resolution}': {dest}")
+            from mpi4py import MPI
+
+            if MPI.COMM_WORLD.rank == 0:  # one copy (the files exist on every rank's return)
+                dest = store_paper_calibration(out)
+                typer.echo(f"stored as the default calibration of resolution '{cfg.geometry.resolution}': {dest}")
+            MPI.COMM_WORLD.Barrier()
 
     app.add_typer(calibrate, name="calibrate")
