@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from _cases import TINY, check, stray_temporaries, write
 
@@ -194,6 +195,10 @@ def test_a_dynamic_case_starts_from_its_quasi_static_lead_in(tmp_path):
     stamp = (lead / "metrics.json").stat().st_mtime_ns
     again = run_case(case(), out)
     assert (lead / "metrics.json").stat().st_mtime_ns == stamp and again["metrics"] == summary["metrics"]
+    (out / "checkpoint.npz").unlink()  # killed before the first dynamic beat ended: the finished lead-in is kept
+    anew = run_case(case(), out)
+    assert (lead / "metrics.json").stat().st_mtime_ns == stamp
+    assert anew["metrics"]["LV"]["sv_ml"] == pytest.approx(summary["metrics"]["LV"]["sv_ml"], rel=1e-9)
     plain = tmp_path / "plain"
     run_case(case(lead_in="none"), plain)
     assert not (plain / LEAD_IN).exists()

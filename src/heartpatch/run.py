@@ -280,9 +280,11 @@ def quasistatic_lead_in(cfg: CaseConfig, out: str | Path, comm=MPI.COMM_WORLD, p
         if progress is not None:
             progress(k, t, f"quasi-static lead-in, {phase}")
 
-    rank_console(comm).print(f"{cfg.name}: quasi-static lead-in to the periodic state in {Path(out) / LEAD_IN}")
-    run_case(twin, Path(out) / LEAD_IN, comm, resume=True, progress=lead_progress)
-    return Path(out) / LEAD_IN / "checkpoint.npz"
+    lead = RunDirectory(Path(out) / LEAD_IN)
+    if not (lead.has_metrics() and lead.checkpoint_state().get("case_hash") == case_hash(twin)):  # else: finished
+        rank_console(comm).print(f"{cfg.name}: quasi-static lead-in to the periodic state in {lead.path}")
+        run_case(twin, lead.path, comm, resume=True, progress=lead_progress)
+    return lead.checkpoint
 
 
 @dataclass
