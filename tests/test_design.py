@@ -374,10 +374,11 @@ def test_the_pipeline_verifies_the_inverse_design_and_checks_the_surrogate(tmp_p
 
     def evaluate(X, kind, rnd, labels=None):
         kinds.append(kind)
+        per_row = [kind] * len(X) if isinstance(kind, str) else kind
         return [
             Point(
                 list(map(float, x)),
-                kind,
+                per_row[i],
                 rnd,
                 f"p{i}",
                 (labels or [""] * len(X))[i],
@@ -388,7 +389,8 @@ def test_the_pipeline_verifies_the_inverse_design_and_checks_the_surrogate(tmp_p
         ]
 
     res = run_design(d, tmp_path, evaluator=evaluate)
-    assert kinds[0] == "initial" and kinds[-2:] == ["verify", "check"]
+    # the verification run and the checks in one call: they share the jobs (no round with an idle one)
+    assert kinds[0] == "initial" and kinds[-1] == ["verify"] + ["check"] * len(d.checks) and len(d.checks) > 0
     inv = res["inverse"]
     nominal_kappa = d.space.nominal[2]
     assert inv["feasible"] and inv["x"]["patch.fiber_angle"] == pytest.approx(0.0, abs=1.0)

@@ -1,7 +1,8 @@
 """The sampling loop of a design: an initial space-filling design, then adaptive batches until the surrogates'
 cross-validated error is below the tolerance or the run budget is spent.
 
-The loop is independent of what a point costs: ``evaluate(X, kind, round)`` returns a :class:`Point` per row of
+The loop is independent of what a point costs: ``evaluate(X, kind, round)`` (``kind`` one string, or one per row
+for the verification runs of :func:`heartpatch.design.runner.run_design`) returns a :class:`Point` per row of
 physical inputs X (a real coupled run through the study runner in :mod:`heartpatch.design.runner`, an analytic
 function in the tests). Each round:
 

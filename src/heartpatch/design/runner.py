@@ -136,13 +136,15 @@ class StudyEvaluator:
         }
         return parse_study(copy.deepcopy(data), source=d.source or "design", text=d.text)
 
-    def __call__(self, X: np.ndarray, kind: str, rnd: int, labels: list[str] | None = None) -> list[Point]:
+    def __call__(self, X: np.ndarray, kind: str | list[str], rnd: int, labels: list[str] | None = None) -> list[Point]:
+        """Run the points ``X`` (one study call: they share the jobs); ``kind`` is one for all or one per row."""
         from heartpatch.report.results import collect_results
         from heartpatch.study import run_study, validate_variants
 
         X = np.atleast_2d(np.asarray(X, dtype=float))
         labels = labels or [""] * len(X)
-        names = [self.add(x, kind, lab) for x, lab in zip(X, labels, strict=True)]
+        kinds = [kind] * len(X) if isinstance(kind, str) else list(kind)
+        names = [self.add(x, k, lab) for x, k, lab in zip(X, kinds, labels, strict=True)]
         study = self.study()
         needed = sorted({n for pair in names for n in pair} | {HEALTHY})
         validate_variants(study.select(needed))
@@ -164,9 +166,9 @@ class StudyEvaluator:
                 break
         metrics = {n: _metrics(self.out, n, r) for n, r in results.items()}
         new = []
-        for x, (name, fib), lab in zip(X, names, labels, strict=True):
+        for x, (name, fib), lab, k in zip(X, names, labels, kinds, strict=True):
             r = results[name]
-            p = Point([float(v) for v in x], kind, rnd, name, lab or study.variants[name].label)
+            p = Point([float(v) for v in x], k, rnd, name, lab or study.variants[name].label)
             if r.state != "done":
                 p.state, p.message = "failed", r.message or r.state
             else:
@@ -224,19 +226,19 @@ def run_design(
     outputs = [o.name for o in design.outputs]
     hist, sur = run_adaptive(design.space, outputs, ev, design.sampling, design.seed, say)
     res = analyse(design, hist, sur)
-    # the verification runs: the inverse design's proposal and the consistency checks
+    # the verification runs, in one call (they share the jobs): the inverse design's proposal and the checks
     inv = res.get("inverse") or {}
+    rows, kinds, labels = [], [], []
     if inv.get("feasible"):
-        x = np.array([inv["x"][k] for k in design.space.keys])
-        hist.points += ev(x[None, :], "verify", len(hist.rounds), ["inverse design (proposed)"])
-    if design.checks:
-        Xc = np.array(
-            [
-                [c.at.get(k, i.nominal) for k, i in zip(design.space.keys, design.space.inputs, strict=True)]
-                for c in design.checks
-            ]
-        )
-        hist.points += ev(Xc, "check", len(hist.rounds), [c.label or c.name for c in design.checks])
+        rows.append([inv["x"][k] for k in design.space.keys])
+        kinds.append("verify")
+        labels.append("inverse design (proposed)")
+    for c in design.checks:
+        rows.append([c.at.get(k, i.nominal) for k, i in zip(design.space.keys, design.space.inputs, strict=True)])
+        kinds.append("check")
+        labels.append(c.label or c.name)
+    if rows:
+        hist.points += ev(np.array(rows, dtype=float), kinds, len(hist.rounds), labels)
     write_points(out, hist)
     res = verify(design, hist, sur, res)  # the same surrogate: only the comparisons with direct runs are new
     write_results(out, res)
