@@ -233,7 +233,7 @@ def run_paths(args) -> None:
             runs = [_common.run_worker(__file__, ranks, [*common, *PATHS[n]], Path(tmp) / f"{n}.json") for n in names]
         for n, r in zip(names, runs, strict=True):
             r["path"] = n
-    key = f"{args.resolution}-P{args.degree}-{ranks}rank"
+    key = args.table or f"{args.resolution}-P{args.degree}-{ranks}rank"  # a table of that key is replaced
     write_paths({key: {"machine": _common.machine(), "runs": runs}})
 
 
@@ -294,6 +294,7 @@ def main() -> None:
         help="add a worker's JSON as path PATH to the heartbeat_paths table KEY (e.g. coarse-P2-1rank)",
     )
     ap.add_argument("--note", action="append", default=[], metavar="KEY=TEXT", help="a remark under table KEY")
+    ap.add_argument("--table", help="with --paths: the table's key (default <resolution>-P<degree>-<ranks>rank)")
     ap.add_argument("--concurrent", action="store_true", help="with --paths: run the paths at the same time")
     ap.add_argument(
         "--include",
