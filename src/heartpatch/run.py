@@ -221,6 +221,10 @@ def previous_cycle_metrics(traces: dict[str, np.ndarray], cycle_start_index: lis
         return None, f"the previous cycle has no metrics: {exc}"
 
 
+#: the subdirectory of a dynamic run that holds its quasi-static lead-in (``heartbeat.lead_in``)
+LEAD_IN = "lead_in"
+
+
 def run_case(
     cfg: CaseConfig,
     out: str | Path,
@@ -248,17 +252,13 @@ def run_case(
     run = prepare_run(cfg, out, comm, restart=restart, resume=resume)
     beat(run, progress)
     result = collect(run)
-    lead_in = Path(out) / LEAD_IN / "metrics.json"
-    if cfg.heartbeat.mode == "dynamic" and lead_in.is_file():
-        lead = json.loads(lead_in.read_text())
+    lead = RunDirectory(Path(out) / LEAD_IN)
+    if cfg.heartbeat.mode == "dynamic" and lead.has_metrics():
+        done = lead.read_metrics()
         keys = ("cycles", "periodic", "periodicity_errors", "seconds_per_cycle")
-        result.summary["lead_in"] = {"directory": LEAD_IN, **{k: lead.get(k) for k in keys}}
+        result.summary["lead_in"] = {"directory": LEAD_IN, **{k: done.get(k) for k in keys}}
     write(run, result)
     return result.summary
-
-
-#: the subdirectory of a dynamic run that holds its quasi-static lead-in (``heartbeat.lead_in``)
-LEAD_IN = "lead_in"
 
 
 def needs_lead_in(cfg: CaseConfig, out: str | Path, resume: bool = True) -> bool:
