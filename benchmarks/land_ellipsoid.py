@@ -155,13 +155,15 @@ def heart(formulation: str, resolution: str, cycles: int) -> dict:
     """Prefit + ``cycles`` beats of the calibrated healthy heart with ``formulation``, and one full-Newton step."""
     import time
 
-    from heartpatch.calibration import default_calibration_dir
+    from heartpatch.calibration import default_calibration_dir, stored_resolutions
     from heartpatch.config import load_case, with_overrides
     from heartpatch.heart import build_heart, coupled_heartbeat
     from heartpatch.run import cycle_metrics, heartbeat_traces
 
     overrides = {"geometry.resolution": resolution, "numerics.incompressibility": formulation}
-    cfg = with_overrides(load_case(default_calibration_dir() / "healthy.toml"), overrides, "benchmark")
+    # the healthy heart calibrated on this mesh where one is stored (else the coarse one), as the paper study does
+    stored = resolution if resolution in stored_resolutions() else "coarse"
+    cfg = with_overrides(load_case(default_calibration_dir(stored) / "healthy.toml"), overrides, "benchmark")
     t0 = time.perf_counter()
     model = build_heart(cfg)
     hb = coupled_heartbeat(cfg, model)
@@ -178,6 +180,7 @@ def heart(formulation: str, resolution: str, cycles: int) -> dict:
     return {
         "formulation": formulation,
         "resolution": resolution,
+        "calibration": stored,
         "cycles": len(r.cycle_start_index),
         "dofs_u": V.dofmap.index_map.size_global * V.dofmap.index_map_bs,
         "dofs_total": model.mechanics.space.dofmap.index_map.size_global * model.mechanics.space.dofmap.index_map_bs,
@@ -204,7 +207,9 @@ def heart_markdown(records: list[dict]) -> str:
         "",
     ]
     keys = sorted({k for r in records for k in r["metrics_last_cycle"]})
-    lines += ["| metric | " + " | ".join(f"{r['formulation']} ({r['resolution']})" for r in records) + " |"]
+    # records before the per-resolution calibration ran the generic-0D calibration of the coarse heart
+    label = {id(r): f"{r['formulation']} ({r['resolution']}, {r.get('calibration', 'generic-0D')} cal.)" for r in records}
+    lines += ["| metric | " + " | ".join(label[id(r)] for r in records) + " |"]
     lines += ["|---|" + "---|" * len(records)]
     for k in keys:
         lines.append(
@@ -217,11 +222,27 @@ def heart_markdown(records: list[dict]) -> str:
         + " | ".join(f"{r['periodicity_errors'][-1]:.2g}" if r["periodicity_errors"] else "-" for r in records)
         + " |"
     )
+    pairs = [
+        (pen, mix)
+        for pen in records
+        for mix in records
+        if (pen["formulation"], mix["formulation"]) == ("penalty", "mixed")
+        and (pen["resolution"], pen.get("calibration")) == (mix["resolution"], mix.get("calibration"))
+    ]
+    if pairs:
+        lines += ["", "Mixed against penalty on the same mesh and calibration (relative difference of the last beat):", ""]
+    for pen, mix in pairs:
+        diffs = []
+        for k in ("LV edv_ml", "LV esv_ml", "LV sv_ml", "LV sw_j", "LV p_peak_mmhg", "RV edv_ml", "RV sv_ml", "RV sw_j"):
+            a, b = pen["metrics_last_cycle"].get(k), mix["metrics_last_cycle"].get(k)
+            if a and b is not None:
+                diffs.append(f"{k.replace('_', ' ')} {100 * (b - a) / abs(a):+.1f} %")
+        lines.append(f"- {label[id(mix)]}: " + ", ".join(diffs))
     lines += ["", 'Residual history of one more step with a fresh tangent every iteration (`newton = "full"`):', ""]
     for r in records:
         res = r["full_newton_step_residuals"]
         ratios = ", ".join(f"{q:.2f}" for q in quadratic(res))
-        lines.append(f"- {r['formulation']}: " + ", ".join(f"{x:.2e}" for x in res) + f" (log ratios {ratios})")
+        lines.append(f"- {label[id(r)]}: " + ", ".join(f"{x:.2e}" for x in res) + f" (log ratios {ratios})")
     lines.append("")
     return "\n".join(lines)
 
