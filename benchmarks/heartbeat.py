@@ -10,8 +10,9 @@ Two measurements, written to benchmarks/results/heartbeat.{json,md}:
 * periodicity methods: cycles to periodicity on the coarse BiV with P2 (the heart of the quick study) with the
   default start, without the prefit, and with neither.
 
-Both run the stored calibrated healthy heart (``heartpatch/data/calibration/coarse/healthy.toml``: stiffness
-multipliers, alpha(t) table, 0D initial pressures) with the resolution and degree overridden.
+Both run the stored calibrated healthy heart of the mesh (``heartpatch/data/calibration/<resolution>/healthy.toml``:
+stiffness multipliers, alpha(t) table, 0D initial pressures; a mesh without one takes another, with a warning, as
+the paper study does) with the resolution and degree overridden.
 
     python benchmarks/heartbeat.py [--resolution default] [--ranks 1,2] [--max-cycles 8]
 
@@ -38,6 +39,7 @@ def worker(args) -> None:
     from mpi4py import MPI
 
     from heartpatch.calibration import default_calibration_dir
+    from heartpatch.calibration.store import resolution_file
     from heartpatch.config import load_case, with_overrides
     from heartpatch.heart import build_heart, coupled_heartbeat
     from heartpatch.run import cycle_metrics, heartbeat_traces
@@ -52,7 +54,9 @@ def worker(args) -> None:
     }
     if args.quadrature_degree:
         overrides["numerics.quadrature_degree"] = args.quadrature_degree
-    cfg = with_overrides(load_case(default_calibration_dir() / "healthy.toml"), overrides, "benchmark")
+    # the healthy heart calibrated on this mesh where one is stored (else another, with a warning), as the study does
+    healthy = resolution_file(default_calibration_dir("{resolution}") / "healthy.toml", args.resolution, "benchmark")
+    cfg = with_overrides(load_case(healthy), overrides, "benchmark")
     t0 = time.perf_counter()
     heart = build_heart(cfg, comm)
     t_build = time.perf_counter() - t0
@@ -73,6 +77,7 @@ def worker(args) -> None:
     data = {
         "ranks": comm.size,
         "resolution": args.resolution,
+        "calibration": healthy.parent.name,
         "degree": args.degree,
         "prefit": not args.no_prefit,
         "accelerate": not args.no_accelerate,
@@ -142,7 +147,8 @@ PATHS = {
         "default",
     ],
     "new": ["--acceleration", "anderson", "--predictor", "quadratic", "--jit", "fast", "--blr", "1e-5"],
-    # the default path of heartpatch run since the fast kernels became the default (exact LU)
+    # the default path from the fast kernels (exact LU) until the renewal rule became the default (2026-12-18):
+    # refresh after a solve of more than 4 iterations; "current+renewal" is the default path since
     "current": ["--acceleration", "anderson", "--predictor", "quadratic", "--jit", "fast"],
     "current+renewal": [
         "--acceleration",

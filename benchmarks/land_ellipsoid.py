@@ -30,6 +30,7 @@ from pathlib import Path
 from _common import RESULTS, commit, machine
 
 import heartpatch  # noqa: F401  (MPI before dolfinx)
+from heartpatch.convergence import richardson
 from heartpatch.verification import LAND_2015_P3_APEX_Z, solve_land_ellipsoid
 
 ORDER = {"coarse": 0, "default": 1, "fine": 2}
@@ -65,6 +66,13 @@ def convergence_lines(runs: list[dict], problem: int) -> list[str]:
                 if len(diffs) == 2 and diffs[0] != 0:
                     text += f", ratio {diffs[1] / diffs[0]:.2f}"
                 text += ")"
+            if len(seq) >= 3:  # the project's Richardson estimate (h = cells^(-1/3); ratios may differ)
+                ex = richardson([r["cells"] ** (-1.0 / 3.0) for r in seq], z)
+                if ex.value is not None:
+                    order = f"observed order {ex.order:.2f}" if ex.order is not None else ex.status
+                    text += f", extrapolated {ex.value:.4f} ({order}, GCI of the finest {ex.uncertainty[-1]:.3f})"
+                else:
+                    text += f", no extrapolation ({ex.status})"
             if problem == 3:
                 text += "; minus the reference " + ", ".join(f"{v - LAND_2015_P3_APEX_Z[point]:+.4f}" for v in z)
             parts.append(text)
@@ -155,15 +163,17 @@ def heart(formulation: str, resolution: str, cycles: int) -> dict:
     """Prefit + ``cycles`` beats of the calibrated healthy heart with ``formulation``, and one full-Newton step."""
     import time
 
-    from heartpatch.calibration import default_calibration_dir, stored_resolutions
+    from heartpatch.calibration import default_calibration_dir
+    from heartpatch.calibration.store import resolution_file
     from heartpatch.config import load_case, with_overrides
     from heartpatch.heart import build_heart, coupled_heartbeat
     from heartpatch.run import cycle_metrics, heartbeat_traces
 
     overrides = {"geometry.resolution": resolution, "numerics.incompressibility": formulation}
-    # the healthy heart calibrated on this mesh where one is stored (else the coarse one), as the paper study does
-    stored = resolution if resolution in stored_resolutions() else "coarse"
-    cfg = with_overrides(load_case(default_calibration_dir(stored) / "healthy.toml"), overrides, "benchmark")
+    # the healthy heart calibrated on this mesh where one is stored (else another, with a warning), as the study does
+    healthy = resolution_file(default_calibration_dir("{resolution}") / "healthy.toml", resolution, "benchmark")
+    stored = healthy.parent.name
+    cfg = with_overrides(load_case(healthy), overrides, "benchmark")
     t0 = time.perf_counter()
     model = build_heart(cfg)
     hb = coupled_heartbeat(cfg, model)
@@ -208,7 +218,9 @@ def heart_markdown(records: list[dict]) -> str:
     ]
     keys = sorted({k for r in records for k in r["metrics_last_cycle"]})
     # records before the per-resolution calibration ran the generic-0D calibration of the coarse heart
-    label = {id(r): f"{r['formulation']} ({r['resolution']}, {r.get('calibration', 'generic-0D')} cal.)" for r in records}
+    label = {
+        id(r): f"{r['formulation']} ({r['resolution']}, {r.get('calibration', 'generic-0D')} cal.)" for r in records
+    }
     lines += ["| metric | " + " | ".join(label[id(r)] for r in records) + " |"]
     lines += ["|---|" + "---|" * len(records)]
     for k in keys:
@@ -230,10 +242,23 @@ def heart_markdown(records: list[dict]) -> str:
         and (pen["resolution"], pen.get("calibration")) == (mix["resolution"], mix.get("calibration"))
     ]
     if pairs:
-        lines += ["", "Mixed against penalty on the same mesh and calibration (relative difference of the last beat):", ""]
+        lines += [
+            "",
+            "Mixed against penalty on the same mesh and calibration (relative difference of the last beat):",
+            "",
+        ]
     for pen, mix in pairs:
         diffs = []
-        for k in ("LV edv_ml", "LV esv_ml", "LV sv_ml", "LV sw_j", "LV p_peak_mmhg", "RV edv_ml", "RV sv_ml", "RV sw_j"):
+        for k in (
+            "LV edv_ml",
+            "LV esv_ml",
+            "LV sv_ml",
+            "LV sw_j",
+            "LV p_peak_mmhg",
+            "RV edv_ml",
+            "RV sv_ml",
+            "RV sw_j",
+        ):
             a, b = pen["metrics_last_cycle"].get(k), mix["metrics_last_cycle"].get(k)
             if a and b is not None:
                 diffs.append(f"{k.replace('_', ' ')} {100 * (b - a) / abs(a):+.1f} %")

@@ -14,11 +14,11 @@ import pytest
 
 from heartpatch.verification import land_ellipsoid_frame, solve_land_ellipsoid
 
-#: Problem 2 apex z [mm], endo and epi: the mixed P2-P1 sequence of benchmarks/results/land_ellipsoid.md (coarse
-#: -26.339 / -28.057, default -26.558 / -28.307, 4.7x the cells) extrapolated with the order 2 of P2 in h (the mesh
-#: size ratio is 0.85 / 0.46). No published number of problem 2 was found to quote; the codes of Land et al. 2015
-#: agree to ~0.5 % (~0.14 mm here).
-P2_ENDO_REF, P2_EPI_REF = -26.65, -28.41
+#: Problem 2 apex z [mm], endo and epi, from the three-mesh sequences of benchmarks/results/land_ellipsoid.md: the
+#: fine meshes (24.7k cells) give -26.579 / -28.283 (mixed) and -26.563 / -28.234 (penalty); Richardson gives
+#: -26.583 (mixed, endo; its epi sequence oscillates) and -26.667 / -28.294 (penalty). No published number of
+#: problem 2 was found to quote; the codes of Land et al. 2015 agree to ~0.5 % (~0.14 mm here).
+P2_ENDO_REF, P2_EPI_REF = -26.60, -28.28
 #: the coarse mesh's discretisation error allowed: mixed ~0.3 mm measured (+ margin); the locking penalty more
 P2_TOL = {"mixed": 0.5, "penalty": 1.5}
 

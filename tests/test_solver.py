@@ -122,9 +122,9 @@ def test_jit_and_refresh_options_keep_the_hash_and_are_validated():
     from heartpatch.run import case_hash
 
     default = CaseConfig.model_validate({})
-    assert default.numerics.jit == "fast" and default.numerics.refresh == "iterations"
-    before = CaseConfig.model_validate({"numerics": {"jit": "default", "refresh": "renewal"}})
-    assert CaseConfig.model_validate(before.model_dump(mode="json")).numerics.refresh == "renewal"
+    assert default.numerics.jit == "fast" and default.numerics.refresh == "renewal"
+    before = CaseConfig.model_validate({"numerics": {"jit": "default", "refresh": "iterations"}})
+    assert CaseConfig.model_validate(before.model_dump(mode="json")).numerics.refresh == "iterations"
     assert case_hash(default) == case_hash(before)
     for bad in ({"jit": "O3"}, {"refresh": "sometimes"}):
         with pytest.raises(ValueError):

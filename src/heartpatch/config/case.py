@@ -214,10 +214,11 @@ class NumericsConfig(Section):
     #: fast-math flags: the tangent in ~0.6x the time, the same converged state) or "default" (DOLFINx's -O2, the
     #: path before). Hashed as "default" (:data:`HASH_AS`).
     jit: Literal["fast", "default"] = "fast"
-    #: with acceleration, when the tangent is refreshed: "iterations" (after a solve of more than 4 iterations) or
-    #: "renewal" (once a solve costs more than the average since the last refresh, the refresh's measured cost
-    #: included). Either converges to the same state: hashed as "iterations" (:data:`HASH_AS`).
-    refresh: Literal["iterations", "renewal"] = "iterations"
+    #: with acceleration, when the tangent is refreshed: "renewal" (default; once a solve costs more than the
+    #: average since the last refresh, the refresh's measured cost included: -7 % run time on the default heart,
+    #: -8 % on the coarse one, benchmarks/results/heartbeat_paths.md) or "iterations" (after a solve of more than 4
+    #: iterations, the rule before). Either converges to the same state: hashed as "iterations" (:data:`HASH_AS`).
+    refresh: Literal["iterations", "renewal"] = "renewal"
 
     @model_validator(mode="after")
     def _mixed_needs_p2(self):
