@@ -39,6 +39,15 @@ def machine() -> dict:
     }
 
 
+def calibrated_healthy(resolution: str) -> Path:
+    """The stored calibrated healthy case of the ``resolution`` mesh (``healthy.toml``); a mesh without one takes
+    another resolution's, with the warning the paper study gives (``calibration.store.resolution_file``)."""
+    from heartpatch.calibration import default_calibration_dir
+    from heartpatch.calibration.store import resolution_file
+
+    return resolution_file(default_calibration_dir("{resolution}") / "healthy.toml", resolution, "benchmark")
+
+
 def run_worker(script: str, ranks: int, args: list[str], out: Path) -> dict:
     """Run ``script --worker ... --json out`` on ``ranks`` MPI ranks and return its JSON."""
     mpiexec = str(Path(sys.executable).with_name("mpiexec"))

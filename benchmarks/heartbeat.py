@@ -38,8 +38,6 @@ import _common  # noqa: E402
 def worker(args) -> None:
     from mpi4py import MPI
 
-    from heartpatch.calibration import default_calibration_dir
-    from heartpatch.calibration.store import resolution_file
     from heartpatch.config import load_case, with_overrides
     from heartpatch.heart import build_heart, coupled_heartbeat
     from heartpatch.run import cycle_metrics, heartbeat_traces
@@ -54,8 +52,7 @@ def worker(args) -> None:
     }
     if args.quadrature_degree:
         overrides["numerics.quadrature_degree"] = args.quadrature_degree
-    # the healthy heart calibrated on this mesh where one is stored (else another, with a warning), as the study does
-    healthy = resolution_file(default_calibration_dir("{resolution}") / "healthy.toml", args.resolution, "benchmark")
+    healthy = _common.calibrated_healthy(args.resolution)
     cfg = with_overrides(load_case(healthy), overrides, "benchmark")
     t0 = time.perf_counter()
     heart = build_heart(cfg, comm)

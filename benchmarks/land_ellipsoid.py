@@ -27,7 +27,7 @@ import json
 import math
 from pathlib import Path
 
-from _common import RESULTS, commit, machine
+from _common import RESULTS, calibrated_healthy, commit, machine
 
 import heartpatch  # noqa: F401  (MPI before dolfinx)
 from heartpatch.convergence import richardson
@@ -163,15 +163,12 @@ def heart(formulation: str, resolution: str, cycles: int) -> dict:
     """Prefit + ``cycles`` beats of the calibrated healthy heart with ``formulation``, and one full-Newton step."""
     import time
 
-    from heartpatch.calibration import default_calibration_dir
-    from heartpatch.calibration.store import resolution_file
     from heartpatch.config import load_case, with_overrides
     from heartpatch.heart import build_heart, coupled_heartbeat
     from heartpatch.run import cycle_metrics, heartbeat_traces
 
     overrides = {"geometry.resolution": resolution, "numerics.incompressibility": formulation}
-    # the healthy heart calibrated on this mesh where one is stored (else another, with a warning), as the study does
-    healthy = resolution_file(default_calibration_dir("{resolution}") / "healthy.toml", resolution, "benchmark")
+    healthy = calibrated_healthy(resolution)
     stored = healthy.parent.name
     cfg = with_overrides(load_case(healthy), overrides, "benchmark")
     t0 = time.perf_counter()
