@@ -77,8 +77,9 @@ def timed_solve(ksp: PETSc.KSP, A: PETSc.Mat) -> tuple[PETSc.Vec, PETSc.Vec, flo
     return x, b, time.perf_counter() - t0
 
 
-def factorize(A: PETSc.Mat, ordering: int, cholesky: bool = False) -> dict:
-    """Analysis + numeric factorization of ``A`` by MUMPS with ``ordering``; times, fill and memory."""
+def factorize(A: PETSc.Mat, ordering: int, cholesky: bool = False, blr: float = 0.0) -> dict:
+    """Analysis + numeric factorization of ``A`` by MUMPS with ``ordering`` (block low-rank at drop tolerance
+    ``blr`` if positive, as ``NewtonOptions.blr_tolerance`` sets it); times, fill and memory."""
     ksp = PETSc.KSP().create(A.getComm())
     ksp.setOperators(A)
     ksp.setType("preonly")
@@ -90,6 +91,9 @@ def factorize(A: PETSc.Mat, ordering: int, cholesky: bool = False) -> dict:
     F.setMumpsIcntl(7, ordering)
     F.setMumpsIcntl(14, 200)
     F.setMumpsIcntl(24, 1)
+    if blr > 0:
+        F.setMumpsIcntl(35, 2)
+        F.setMumpsCntl(7, blr)
     t0 = time.perf_counter()
     pc.setUp()  # symbolic (analysis) + numeric
     first = time.perf_counter() - t0
@@ -102,15 +106,27 @@ def factorize(A: PETSc.Mat, ordering: int, cholesky: bool = False) -> dict:
     numeric = time.perf_counter() - t0
     x, b, solve = timed_solve(ksp, A)
     entries, memory = F.getMumpsInfog(29), F.getMumpsInfog(22)
+    if blr > 0:  # how good a preconditioner the compressed factors are: one back-solve, then GMRES on K
+        res = A.createVecLeft()
+        A.mult(x, res)
+        res.axpy(-1.0, b)
+        residual = res.norm() / b.norm()
+        ksp.setType("gmres")
+        ksp.setTolerances(rtol=1e-10, max_it=200)
+        x.set(0.0)
+        t0 = time.perf_counter()
+        ksp.solve(b, x)
+        gmres_s, its = time.perf_counter() - t0, ksp.getIterationNumber()
     ksp.destroy()  # one factorization alive at a time: the peak memory is that of a heartbeat's solver
     return {
         "ordering": ORDERINGS[ordering],
-        "factor": "LDL^T" if cholesky else "LU",
+        "factor": ("LDL^T" if cholesky else "LU") + (f" BLR {blr:g}" if blr > 0 else ""),
         "first_s": first,
         "numeric_s": numeric,
         "solve_s": solve,
         "factor_entries": entries,
         "memory_mb": memory,
+        **({"preconditioner_residual": residual, "iterations": its, "gmres_s": gmres_s} if blr > 0 else {}),
         "x": x,
         "b": b,
     }
@@ -177,6 +193,14 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--resolution", default="default")
     ap.add_argument("--orderings", default="0,2,3,4,5,6,7", help="MUMPS ICNTL(7) values")
+    ap.add_argument(
+        "--blr",
+        default="",
+        help="block low-rank drop tolerances (CNTL(7)) to factorize with, automatic ordering, e.g. 1e-8,1e-6,1e-4: "
+        "each row also gives one back-solve's residual on K and the GMRES iterations to 1e-10 it preconditions",
+    )
+    ap.add_argument("--no-gamg", action="store_true", help="leave out the GMRES + GAMG row")
+    ap.add_argument("--name", default=None, help="record name (default factorization_<resolution>)")
     args = ap.parse_args()
     A, mech = loaded_tangent(args.resolution)
     n = A.getSize()[0]
@@ -194,7 +218,16 @@ def main() -> None:
             flush=True,
         )
         rows.append(r)
-    best = min(rows, key=lambda r: r["numeric_s"])
+    for tol in [float(x) for x in args.blr.split(",") if x]:
+        r = factorize(A, 7, blr=tol)
+        print(
+            f"automatic {r['factor']}: first {r['first_s']:.2f} s, numeric {r['numeric_s']:.2f} s, solve "
+            f"{r['solve_s']:.3f} s, {r['factor_entries']:.3g} entries, {r['memory_mb']} MB, ||K x - b|| / ||b|| = "
+            f"{r['preconditioner_residual']:.2e}, GMRES {r['iterations']} its to 1e-10 in {r['gmres_s']:.2f} s",
+            flush=True,
+        )
+        rows.append(r)
+    best = min((r for r in rows if "BLR" not in r["factor"]), key=lambda r: r["numeric_s"])
     S = A.copy()
     S.axpy(1.0, At)
     S.scale(0.5)
@@ -210,13 +243,14 @@ def main() -> None:
         f"||K x - b|| / ||b|| = {chol['preconditioner_residual']:.2e}"
     )
     rows.append(chol)
-    amg = krylov_amg(A, mech.space)
-    print(
-        f"GMRES + GAMG: setup {amg['first_s']:.2f} s, {amg['iterations']} iterations in {amg['solve_s']:.2f} s, "
-        f"converged {amg['converged']}, ||K x - b|| / ||b|| = {amg['preconditioner_residual']:.2e}",
-        flush=True,
-    )
-    rows.append(amg)
+    amg = None if args.no_gamg else krylov_amg(A, mech.space)
+    if amg is not None:
+        print(
+            f"GMRES + GAMG: setup {amg['first_s']:.2f} s, {amg['iterations']} iterations in {amg['solve_s']:.2f} s, "
+            f"converged {amg['converged']}, ||K x - b|| / ||b|| = {amg['preconditioner_residual']:.2e}",
+            flush=True,
+        )
+        rows.append(amg)
     keep = (
         "ordering",
         "factor",
@@ -227,6 +261,7 @@ def main() -> None:
         "memory_mb",
         "preconditioner_residual",
         "iterations",
+        "gmres_s",
     )
     table = [{k: r[k] for k in keep if k in r} for r in rows]
     record = {
@@ -255,7 +290,12 @@ def main() -> None:
             f"| {r.get('factor_entries', 0):.3g} | {r.get('memory_mb', '')} | {'' if pr is None else f'{pr:.2e}'} "
             f"| {r.get('iterations', '')} |"
         )
-    _common.write(f"factorization_{args.resolution}", record, "\n".join(lines) + "\n")
+    lines.append(
+        "\nK x - b: one back-solve's relative residual on K (LDL^T of sym(K), BLR: how good a preconditioner of K the "
+        "factors are); Krylov its: GMRES iterations on K to the tolerance of the row (GAMG: 1e-8), or, for BLR rows, "
+        "preconditioned by the compressed factors to 1e-10."
+    )
+    _common.write(args.name or f"factorization_{args.resolution}", record, "\n".join(lines) + "\n")
 
 
 if __name__ == "__main__":
