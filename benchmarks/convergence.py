@@ -51,6 +51,7 @@ from heartpatch.geometry.model import MESH_SIZE_FACTOR  # noqa: E402
 from heartpatch.report.record import study_record  # noqa: E402
 from heartpatch.report.uncertainty import MESH_UNCERTAINTY_DIR_ENV, stored_mesh_uncertainty_path  # noqa: E402
 from heartpatch.study import parse_study, run_study, study_path, variant_run  # noqa: E402
+from heartpatch.study.store import finished_record, plan_study  # noqa: E402
 
 VARIANTS = (
     "healthy",
@@ -97,14 +98,41 @@ def study_of(levels: str, calibration: Path | None, mode: str = "quasistatic"):
     return data, path
 
 
-def level_study(data: dict, path: Path, level: str, variants):
-    """The paper study on one mesh level, restricted to ``variants``."""
-    study = parse_study(copy.deepcopy(data), source=str(path), root=path.parent, preset=f"conv_{level}")
+def level_study(data: dict, path: Path, level: str, variants, starts: dict[str, Path] | None = None):
+    """The paper study on one mesh level, restricted to ``variants``; a variant in ``starts`` begins from that
+    checkpoint's 0D state (``heartbeat.start_state``) instead of its own start."""
+    data = copy.deepcopy(data)
+    for name, start in (starts or {}).items():
+        data["variants"][name].setdefault("heartbeat", {})["start_state"] = str(start.resolve())
+    study = parse_study(data, source=str(path), root=path.parent, preset=f"conv_{level}")
     return study.select(list(variants))
 
 
-def run_level(data: dict, path: Path, level: str, variants, out: Path, jobs: int, ranks: int):
-    run_study(level_study(data, path, level, variants), out, jobs=jobs, ranks_per_job=ranks)
+def warm_starts(data: dict, path: Path, root: Path, levels: list[str], level: str, variants) -> dict[str, Path]:
+    """Which variants of ``level`` start from the periodic state of the same variant on the nearest coarser level
+    of ``levels`` (its 0D state; the heart inflated to its volumes): every variant finished there, except one this
+    level already computed or began from its own start (kept as it began, so a resumed study stays one study).
+
+    Near the periodic state from the first beat, a variant needs fewer beats: the default heart's variants took 4-6
+    from their own starts (PV prefit, or the healthy heart's state)."""
+    before = levels[: levels.index(level)]
+    if not before:
+        return {}
+    own = plan_study(level_study(data, path, level, variants), root / level)
+    starts = {}
+    for name in variants:
+        if own.get(name) in ("cached", "resume"):
+            continue
+        for coarser in reversed(before):
+            ckpt = variant_run(root / coarser, name).checkpoint
+            if finished_record(root / coarser, name) is not None and ckpt.is_file():
+                starts[name] = ckpt
+                break
+    return starts
+
+
+def run_level(data: dict, path: Path, level: str, variants, out: Path, jobs: int, ranks: int, starts=None):
+    run_study(level_study(data, path, level, variants, starts), out, jobs=jobs, ranks_per_job=ranks)
 
 
 def level_findings(out: Path, study) -> list[dict]:
@@ -169,6 +197,12 @@ def main() -> None:
         help="also store each level's table as the package's mesh uncertainty of that built-in heart "
         "(src/heartpatch/data/mesh_uncertainty/), which every study report on it then uses",
     )
+    ap.add_argument(
+        "--no-warm-start",
+        action="store_true",
+        help="every variant from its own start (PV prefit or start_from) instead of the periodic state of the same "
+        "variant on the nearest coarser level (warm_starts)",
+    )
     ap.add_argument("--dry-run", action="store_true", help="print the plan and stop")
     ap.add_argument(
         "--no-run",
@@ -190,21 +224,29 @@ def main() -> None:
         print(f"calibration on every mesh: {args.calibration} (the stored '{ref}' calibration)")
     data, path = study_of(levels, args.calibration, args.mode)
     root = args.out / args.mode
+
+    def starts_of(level):
+        return {} if args.no_warm_start else warm_starts(data, path, root, levels, level, variants)
+
     if args.dry_run:
         for level in levels:
-            study = level_study(data, path, level, variants)
-            print(f"{level} ({args.mode}): {', '.join(study.variants)} -> {root / level}")
+            study = level_study(data, path, level, variants, starts_of(level))
+            warm = [n for n, v in study.variants.items() if v.config["heartbeat"].get("start_state")]
+            print(f"{level} ({args.mode}): {', '.join(study.variants)} -> {root / level}; warm: {', '.join(warm)}")
         return
-    values, findings = {}, {}
+    values, findings, warm = {}, {}, {}
     for level in levels:
         out = root / level
         print(f"=== level {level} ({args.mode}): {len(variants)} variants -> {out}", flush=True)
+        starts = starts_of(level)
         if not args.no_run:
-            run_level(data, path, level, variants, out, args.jobs, args.ranks_per_job)
+            run_level(data, path, level, variants, out, args.jobs, args.ranks_per_job, starts)
+            starts = starts_of(level)  # (the same: what ran warm stays warm)
         elif not (out / "study.json").is_file():
             print(f"    {level}: not started, left out")
             continue
-        study = level_study(data, path, level, variants)
+        study = level_study(data, path, level, variants, starts)
+        warm[level] = {n: p.parent.parent.parent.name for n, p in starts.items()}
         values[level] = level_values(out, variants, study)
         findings[level] = level_findings(out, study)
     levels = [lv for lv in levels if lv in values]
@@ -253,6 +295,7 @@ def main() -> None:
         },
         "resolution": {"tolerance": args.tol, "chosen": chosen, "levels": table},
         "findings": findings,
+        "warm_starts": warm,  # level -> {variant: the coarser level whose periodic 0D state it started from}
     }
     lines = [
         "# Mesh convergence of the paper study\n",
@@ -262,6 +305,12 @@ def main() -> None:
         *(
             f"- {lv}: worst |FR - FR*| = {_fmt(t['worst'])} ({t['where']}) -> {'within' if t['within'] else 'not'}"
             for lv, t in table.items()
+        ),
+        *(
+            f"- {lv}: started from the periodic 0D state of a coarser level: "
+            + ", ".join(f"{n} ({c})" for n, c in w.items())
+            for lv, w in warm.items()
+            if w
         ),
         "",
         "| variant | quantity | " + " | ".join(f"{lv}" for lv in levels) + " | converged | order | status | paper |",

@@ -362,3 +362,38 @@ def test_quadratic_predictor_and_accelerated_solver_reach_the_same_states(tmp_pa
             assert V[c] == pytest.approx(V_old[c], rel=1e-8)
         assert np.allclose(x, x_old, rtol=1e-6, atol=1e-9)
     assert runs["quadratic"][0] < its_old
+
+
+def test_a_first_beat_from_another_meshs_state_keeps_blood_and_starts_near_periodic(one_beat, tmp_path):
+    """``heartbeat.start_state``: only the checkpoint's 0D state is read (its displacement here lies on another
+    mesh, 1 mm away: a restart from it is refused), the heart at rest is inflated to its ventricular volumes, the
+    rest of the loop takes the state as it is with its total blood volume, and the beat that follows a beat ends
+    closer to periodic than the first beat after the PV prefit (SPEC 7 error)."""
+    from heartpatch.run import start_from_state
+
+    _, beaten, ckpt, cache = one_beat
+    with np.load(ckpt) as data:
+        arrays = {k: data[k] for k in data.files}
+    arrays["u__X"] = arrays["u__X"] + 1.0  # "another mesh"
+    other = tmp_path / "other_mesh.npz"
+    np.savez(other, **arrays)
+    y = arrays["state__x"]
+    _, hb = make_heartbeat(cache=cache)
+    with pytest.raises(ConfigError, match="does not match this mesh"):
+        hb.load(other)
+    info = start_from_state(hb, other)
+    assert info["method"] == "start state" and not hb.at_rest and hb.first_step
+    V = hb.mech.cavity_volumes()
+    assert (V["LV"], V["RV"]) == pytest.approx((y[V_V_L], y[V_V_R]), rel=1e-6)
+    assert (hb.x[V_V_L], hb.x[V_V_R]) == (V["LV"], V["RV"])  # the 0D model holds the 3D volumes
+    assert hb.circ.total_blood_volume(hb.x) == pytest.approx(hb.circ.total_blood_volume(y), rel=1e-12)
+    others = [i for i in range(y.size) if i not in (V_V_L, V_V_R)]
+    assert np.allclose(np.delete(hb.x, [V_V_L, V_V_R]), np.delete(y, [V_V_L, V_V_R]), rtol=1e-3) and others
+    hb.run(max_cycles=1)
+    assert hb.result.prefit["method"] == "start state"  # no PV prefit on top
+    assert hb.result.periodicity_errors[0] < 0.5 * beaten.result.periodicity_errors[0]
+    bad = tmp_path / "short.npz"
+    arrays["state__x"] = y[:-1]
+    np.savez(bad, **arrays)
+    with pytest.raises(ConfigError, match="0D state has"):
+        start_from_state(make_heartbeat(cache=cache)[1], bad)

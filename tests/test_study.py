@@ -598,3 +598,31 @@ def test_every_variant_is_validated_before_anything_runs(tmp_path):
     assert msg.startswith("2 of 3 variants of study 'tiny' are invalid:")
     assert "variant 'fibrotic': " in msg and "variant 'broken': " in msg and "variant 'healthy'" not in msg
     assert "0 < t_ed < t_es < T" in msg and not out.exists()
+
+
+def test_a_start_state_replaces_start_from_and_is_hashed_by_what_it_holds(tmp_path):
+    """``heartbeat.start_state`` (another run's 0D state, e.g. a coarser mesh's): the variant no longer waits for
+    its start_from; its hash sees the checkpoint's 0D state, not where the file lies."""
+
+    def checkpoint(name, x):
+        path = tmp_path / name
+        state = json.dumps({"cycle": 1})
+        raw = np.frombuffer(state.encode(), dtype=np.uint8)
+        np.savez(path, u__X=np.zeros((1, 3)), u__values=np.zeros((1, 3)), state__x=x, state__json=raw)
+        return path
+
+    x = np.linspace(1.0, 2.0, 12)
+    a, b, c = checkpoint("a.npz", x), checkpoint("b.npz", x), checkpoint("c.npz", x + 1e-9)
+    text = SMALL.replace("[variants.basic]\n", "[variants.basic]\nstart_from = 'healthy'\n")
+
+    def basic(path):
+        return study_of(text.replace("[variants.basic]\n", f"[variants.basic]\nheartbeat.start_state = '{path}'\n"))
+
+    s = basic(a)
+    assert s.variants["basic"].start_from is None and s.variants["basic"].start_hash is None
+    assert s.variants["basic"].hash == basic(b).variants["basic"].hash  # the same state elsewhere
+    assert s.variants["basic"].hash != basic(c).variants["basic"].hash  # another state
+    assert s.variants["basic"].hash != study_of(text).variants["basic"].hash
+    assert s.variants["healthy"].hash == study_of(text).variants["healthy"].hash  # the others as they were
+    with pytest.raises(ConfigError, match="start_state: file not found"):
+        basic(tmp_path / "missing.npz")

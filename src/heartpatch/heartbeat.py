@@ -493,11 +493,7 @@ class CoupledHeartbeat:
         res = integrate(surrogate, self.x, t0=0.0, dt=1e-3, until_periodic=True, tol=1e-9, max_cycles=200)
         y = np.array(res.cycle_end_states[-1], dtype=float)
         self._restore(end_diastole)
-        self.move_ventricles({"LV": float(y[V_V_L]), "RV": float(y[V_V_R])}, steps=steps)
-        V = self.mech.cavity_volumes()
-        x = y.copy()
-        x[V_V_L], x[V_V_R] = V["LV"], V["RV"]
-        self.x = self._conserve_blood_volume(x, y)
+        self.start_at(y, steps=steps)
         self.first_step = True
         return {
             "method": "PV prefit",
@@ -535,13 +531,7 @@ class CoupledHeartbeat:
         y, n, err, why = plausible_fixed_point(S, y_k, z_k, history, change, volumes, tol=tol, max_cycles=max_cycles)
         if why:  # no correction: the next cycle starts where this one ended (the plain fixed-point iteration)
             return {"method": "defect-corrected surrogate", "rejected": why, "secants": len(history)}
-        x = y.copy()
-        moved = move_ventricles and self.mech.dynamics is None
-        if moved:
-            moved = self.move_ventricles({"LV": float(y[V_V_L]), "RV": float(y[V_V_R])})
-        V = self.mech.cavity_volumes()
-        x[V_V_L], x[V_V_R] = V["LV"], V["RV"]
-        self.x = self._conserve_blood_volume(x, z_k)
+        moved = self.start_at(y, reference=z_k, move=move_ventricles and self.mech.dynamics is None)
         return {
             "method": "defect-corrected surrogate",
             "elastance_fits": surrogate.fits,
@@ -551,6 +541,16 @@ class CoupledHeartbeat:
             "ventricles_moved": moved,
             "dV": [float(y[V_V_L] - z_k[V_V_L]), float(y[V_V_R] - z_k[V_V_R])],
         }
+
+    def start_at(self, y: np.ndarray, reference=None, move: bool = True, steps: int = 2) -> bool:
+        """The 0D state becomes ``y``, the 3D cavities moved to its ventricular volumes (:meth:`move_ventricles`;
+        unless ``move`` is False or that fails: they keep theirs) and the total blood volume that of ``reference``
+        (default ``y``). Returns whether the cavities moved."""
+        moved = move and self.move_ventricles({"LV": float(y[V_V_L]), "RV": float(y[V_V_R])}, steps=steps)
+        V, x = self.mech.cavity_volumes(), np.array(y, dtype=float)
+        x[V_V_L], x[V_V_R] = V["LV"], V["RV"]
+        self.x = self._conserve_blood_volume(x, y if reference is None else reference)
+        return moved
 
     def move_ventricles(self, volumes: dict[str, float], steps: int = 2) -> bool:
         """Bring the 3D cavities to ``volumes`` (mm^3) at the current time (quasi-static, pressures as multipliers).

@@ -27,6 +27,8 @@ import numpy as np
 from mpi4py import MPI
 
 import heartpatch
+from heartpatch.checkpoint import load_checkpoint
+from heartpatch.circulation import V_V_L, V_V_R
 from heartpatch.config import CaseConfig, with_overrides, without_neutral_keys
 from heartpatch.errors import ConfigError, SolverError
 from heartpatch.heart import (
@@ -322,6 +324,26 @@ class RunState:
         )
 
 
+def start_from_state(hb, path, steps: int = 6) -> dict:
+    """The first beat from another run's 0D state (``heartbeat.start_state``), instead of the PV prefit.
+
+    Only the checkpoint's ``x`` is read, so any mesh's run serves (e.g. a coarser one of the same heart): the heart
+    at rest is inflated to its ventricular volumes at t = 0 and the rest of the closed loop takes the state as it
+    is, with its total blood volume (:meth:`~heartpatch.heartbeat.CoupledHeartbeat.start_at`). Quasi-static.
+    """
+    y = np.asarray(load_checkpoint(path, {})["x"], dtype=float)
+    if y.shape != hb.x.shape:
+        raise ConfigError(f"heartbeat.start_state {path}: its 0D state has {y.size} values, this model {hb.x.size}")
+    for c in ("LV", "RV"):
+        hb.alpha[c].value = hb.activation(hb.t, c)
+    if not hb.start_at(y, steps=steps):
+        raise SolverError(f"the heart at rest could not be inflated to the volumes of heartbeat.start_state {path}")
+    hb.first_step, hb.at_rest = True, False
+    dV = {c: float(hb.x[i] - y[i]) for c, i in (("LV", V_V_L), ("RV", V_V_R))}
+    hb.result.prefit = {"method": "start state", "path": str(path), "dV": dV}
+    return hb.result.prefit
+
+
 def prepare_run(
     cfg: CaseConfig, out: str | Path, comm=MPI.COMM_WORLD, restart: str | Path | None = None, resume: bool = True
 ) -> RunState:
@@ -351,6 +373,10 @@ def prepare_run(
         console.print(f"resuming from {rd.checkpoint} after cycle {len(hb.result.cycle_start_index)}")
     if restart is not None and not resumed:
         hb.load(restart)
+    elif hbc.start_state is not None and not resumed and hbc.mode == "quasistatic":
+        info = start_from_state(hb, hbc.start_state)
+        dV = ", ".join(f"{c} {v * MM3_TO_ML:+.2f} mL" for c, v in info["dV"].items())
+        console.print(f"first beat from the 0D state of {hbc.start_state} (cavities off its volumes by {dV})")
     if comm.rank == 0:
         rd.prepare(resumed)
     comm.barrier()

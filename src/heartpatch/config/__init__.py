@@ -41,6 +41,7 @@ from heartpatch.config.case import (
     PatchSpec,
     SpringConfig,
     load_case,
+    resolve_paths,
     with_overrides,
 )
 from heartpatch.config.hashing import HASH_AS, HASH_NEUTRAL, without_neutral_keys
@@ -71,6 +72,7 @@ __all__ = [
     "PatchSpec",
     "SpringConfig",
     "load_case",
+    "resolve_paths",
     "with_overrides",
     "without_neutral_keys",
 ]

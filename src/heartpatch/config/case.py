@@ -319,6 +319,12 @@ class HeartbeatConfig(Section):
         description="quasi-static runs: after each cycle that is not periodic, start the next from the fixed point "
         "of the defect-corrected 0D surrogate (quasi-Newton on the cycle map)",
     )
+    start_state: Path | None = Field(
+        None,
+        description="a checkpoint (another run's checkpoint.npz, on any mesh: e.g. a coarser mesh of the same heart) "
+        "whose 0D state the first beat starts from, the 3D heart inflated from rest to its ventricular volumes; "
+        "instead of the PV prefit (quasi-static) and of a study's start_from",
+    )
     output_times: list[float] = Field(
         default_factory=lambda: [0.0, 0.2, 0.3, 0.4, 0.6],
         description="fractions of the period T at which 3D fields of the last cycle are written",
@@ -335,6 +341,13 @@ class HeartbeatConfig(Section):
             raise ValueError(f"heartbeat.min_cycles ({self.min_cycles}) exceeds max_cycles ({self.max_cycles})")
         if any(not 0 <= f < 1 for f in self.output_times):
             raise ValueError("heartbeat.output_times are fractions of the period, each in [0, 1)")
+        if self.start_state is not None and not Path(self.start_state).is_file():
+            raise ValueError(f"heartbeat.start_state: file not found: {self.start_state}")
+        if self.start_state is not None and self.mode == "dynamic" and self.lead_in == "none":
+            raise ValueError(
+                "heartbeat.start_state moves the heart quasi-statically: a dynamic case needs lead_in = 'quasistatic' "
+                "(its quasi-static lead-in starts from the state)"
+            )
         return self
 
 
@@ -551,21 +564,30 @@ class CaseConfig(Section):
         return v
 
 
-def load_case(path: str | Path) -> CaseConfig:
-    """Read and validate a case TOML file (relative ``geometry.path`` / ``boundary_path`` are relative to it)."""
-    path = Path(path)
-    data = read_toml(path)
-    for section, key in (
-        ("geometry", "path"),
-        ("geometry", "boundary_path"),
-        ("activation", "table"),
-        ("fibers", "path"),
-        ("fibers", "sheet_path"),
-    ):
+#: the case keys that name files: relative to the file that sets them (the case, a study, a base case)
+PATH_KEYS = (
+    ("geometry", "path"),
+    ("geometry", "boundary_path"),
+    ("activation", "table"),
+    ("fibers", "path"),
+    ("fibers", "sheet_path"),
+    ("heartbeat", "start_state"),
+)
+
+
+def resolve_paths(data: dict, root: Path) -> dict:
+    """``data`` (a case as a dict) with its relative :data:`PATH_KEYS` made absolute against ``root``, in place."""
+    for section, key in PATH_KEYS:
         sec = data.get(section)
         if isinstance(sec, dict) and isinstance(sec.get(key), str) and not Path(sec[key]).is_absolute():
-            sec[key] = str((path.parent / sec[key]).resolve())
-    return validate(CaseConfig, data, source=str(path))
+            sec[key] = str((Path(root) / sec[key]).resolve())
+    return data
+
+
+def load_case(path: str | Path) -> CaseConfig:
+    """Read and validate a case TOML file (its relative file names, :data:`PATH_KEYS`, are relative to it)."""
+    path = Path(path)
+    return validate(CaseConfig, resolve_paths(read_toml(path), path.parent), source=str(path))
 
 
 def with_overrides(cfg: CaseConfig, overrides: dict, source: str = "options") -> CaseConfig:

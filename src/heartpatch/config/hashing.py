@@ -8,8 +8,13 @@ calibration (tests/test_checkpoint.py pins two hashes).
 from __future__ import annotations
 
 import copy
+import hashlib
+from pathlib import Path
+
+import numpy as np
 
 from heartpatch.config.case import BoundaryConfig
+from heartpatch.errors import ConfigError
 
 #: Case keys added after results were computed, with the value that means "as before" (the code path that existed
 #: then): a case that leaves such a key at that value hashes as it did before the key existed (the run's case hash
@@ -34,6 +39,8 @@ HASH_NEUTRAL: dict[tuple[str, ...], object] = {
     ("numerics", "refresh"): "iterations",
     # a dynamic run from rest without a quasi-static lead-in (issue 14 item 5; quasi-static runs: HASH_AS_QUASISTATIC)
     ("heartbeat", "lead_in"): "none",
+    # the first beat from another run's 0D state (issue 15: a finer mesh from a coarser one's periodic state)
+    ("heartbeat", "start_state"): None,
     # how the heart is held: the paper's clamped base and no springs (issue 16)
     ("boundary",): BoundaryConfig().model_dump(mode="json"),
 }
@@ -84,4 +91,17 @@ def without_neutral_keys(data: dict) -> dict:
         table, key = _table_of(data, path)
         if table is not None and key in table and table[key] == neutral:
             del table[key]
+    beat = data.get("heartbeat")
+    if isinstance(beat, dict) and beat.get("start_state"):  # what starts the run, wherever the file lies
+        beat["start_state"] = start_state_digest(beat["start_state"])
     return data
+
+
+def start_state_digest(path: str | Path) -> str:
+    """The hash of a checkpoint's 0D state (``heartbeat.start_state`` is hashed by what it holds, not its path)."""
+    try:
+        with np.load(path) as data:
+            x = np.ascontiguousarray(data["state__x"], dtype=float)
+    except (OSError, KeyError, ValueError) as exc:
+        raise ConfigError(f"heartbeat.start_state: {path} is not a heartpatch checkpoint ({exc})") from None
+    return "x:" + hashlib.sha256(x.tobytes()).hexdigest()[:16]

@@ -43,7 +43,7 @@ from pydantic import BaseModel, ConfigDict, Field, create_model, field_validator
 
 import heartpatch
 from heartpatch.calibration.store import resolution_file
-from heartpatch.config import CaseConfig, closest, read_toml_text, validate, without_neutral_keys
+from heartpatch.config import CaseConfig, closest, read_toml_text, resolve_paths, validate, without_neutral_keys
 from heartpatch.errors import ConfigError, HeartpatchError
 from heartpatch.run import case_hash
 from heartpatch.validation import validate_case
@@ -442,15 +442,6 @@ def load_study(name_or_path: str | Path, preset: str | None = None) -> Study:
     return parse_study(data, source=str(path), root=path.parent, preset=preset, text=text)
 
 
-def _resolve_paths(data: dict, root: Path) -> dict:
-    """Relative ``geometry.path`` / ``boundary_path`` and ``activation.table`` are relative to the study file."""
-    for section, key in (("geometry", "path"), ("geometry", "boundary_path"), ("activation", "table")):
-        sec = data.get(section)
-        if isinstance(sec, dict) and isinstance(sec.get(key), str) and not Path(sec[key]).is_absolute():
-            sec[key] = str((root / sec[key]).resolve())
-    return data
-
-
 def read_base_case(path: Path, source: str) -> dict:
     """The case TOML of ``[study] base_case`` as a dict (its relative paths taken relative to itself)."""
     if not path.is_file():
@@ -459,7 +450,7 @@ def read_base_case(path: Path, source: str) -> dict:
         data = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{source}: study.base_case {path}: invalid TOML: {exc}") from None
-    data = _resolve_paths(data, path.parent)
+    data = resolve_paths(data, path.parent)
     validate(CaseConfig, copy.deepcopy(data), source=f"{source}: study.base_case {path}")
     data.pop("name", None)
     return data
@@ -534,7 +525,7 @@ def parse_study(
         merged = deep_merge(base, overrides_of(name, ()))
         merged = deep_merge(merged, preset_overrides)
         merged["name"] = name
-        merged = _resolve_paths(merged, root)
+        merged = resolve_paths(merged, root)
         case = validate(CaseConfig, merged, source=f"{source}: variant '{name}'")
         groups = (s.group,) if isinstance(s.group, str) else tuple(s.group)
         if not groups:
@@ -551,6 +542,8 @@ def parse_study(
             paper=s.paper,
         )
     starts = {n: specs[n].start_from if n in specs else generated[n][1].start_from for n in variants}
+    # a variant with its own heartbeat.start_state (another run's 0D state, e.g. a coarser mesh's) starts from that
+    starts = {n: None if variants[n].config["heartbeat"].get("start_state") else s for n, s in starts.items()}
     variants = _resolve_starts(variants, starts if use_starts else {}, source)
     for v in variants.values():
         if v.reference is not None and v.reference not in variants:
