@@ -246,8 +246,8 @@ def main() -> None:
             print(f"    {level}: not started, left out")
             continue
         study = level_study(data, path, level, variants, starts)
-        warm[level] = {n: p.parent.parent.parent.name for n, p in starts.items()}
         values[level] = level_values(out, variants, study)
+        warm[level] = {n: p.parent.parent.parent.name for n, p in starts.items() if n in values[level]}
         findings[level] = level_findings(out, study)
     levels = [lv for lv in levels if lv in values]
     family = [lv for lv in UNIFORM if lv in levels]
