@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -14,6 +16,8 @@ from heartpatch.surrogate import corrected_fixed_point
 from heartpatch.mechanics import GeneralizedAlpha
 from heartpatch.run import cycle_metrics, heartbeat_traces
 from heartpatch.units import KPA_TO_MMHG
+
+DATA = Path(__file__).resolve().parents[1] / "src" / "heartpatch" / "data"
 
 #: a cheap but real beat: coarse BiV, P1, large steps
 CASE = {
@@ -207,6 +211,35 @@ def test_fit_elastance_recovers_a_known_ventricle():
     p = (E_min + (E_max - E_min) * y) * (V - V_u)
     fit = fit_elastance(t, p, V, y)
     assert fit == pytest.approx((E_min, E_max, V_u), rel=1e-6)
+
+
+def test_the_surrogate_contracts_with_the_hearts_own_activation():
+    """A ventricle whose elastance follows the calibrated alpha(t) (later and shorter than SPEC 7's y_v): the
+    surrogate fitted with that activation's shape recovers it and predicts its pressures; the SPEC 7 shape
+    (surrogate = "syspul", the rule before) can do neither."""
+    from types import SimpleNamespace
+
+    from heartpatch.activation import ActivationTable
+    from heartpatch.circulation import SysPulModel
+    from heartpatch.surrogate import activation_shape, fitted_surrogate
+
+    act = ActivationTable.read_csv(DATA / "calibration" / "default" / "activation.csv", T=1.0)
+    t = np.linspace(0, 1, 401)
+    V = 150e3 - 60e3 * np.sin(np.pi * np.clip((t - 0.15) / 0.35, 0, 1)) ** 2 + 5e3 * np.cos(3 * t)
+    law = {"LV": (1e-5, 3e-4, 80e3), "RV": (8e-6, 1.2e-4, 70e3)}
+    p = {c: (E0 + (E1 - E0) * activation_shape(act, c)(t)) * (V - Vu) for c, (E0, E1, Vu) in law.items()}
+    beat = SimpleNamespace(cycle_start_index=[0], t=list(t), p=p, V3d={"LV": V, "RV": V})
+    circ = SysPulModel(ventricles="coupled")
+    own = fitted_surrogate(circ, act, beat, shape="activation")
+    for c in law:
+        assert own.fits[c] == pytest.approx(law[c], rel=1e-6)
+    x = np.zeros((t.size, 18))
+    x[:, V_V_L] = x[:, V_V_R] = V
+    np.testing.assert_allclose(own.ventricular_pressures(x, t)[:, 0], p["LV"], rtol=1e-6)
+    old = fitted_surrogate(circ, act, beat, shape="syspul")
+    assert np.max(np.abs(old.ventricular_pressures(x, t)[:, 0] - p["LV"])) > 0.1 * np.max(p["LV"])
+    with pytest.raises(ValueError, match="surrogate activation"):
+        fitted_surrogate(circ, act, beat, shape="elastance")
 
 
 def test_corrected_fixed_point_is_exact_for_a_constant_defect():

@@ -413,6 +413,7 @@ class SysPulModel:
         ventricles: VentricleMode = "elastance",
         newton_tol: float = 1e-9,
         newton_max_iter: int = 30,
+        ventricle_activation=None,
     ):
         if ventricles not in ("elastance", "coupled"):
             raise ConfigError(f"circulation 'ventricles' mode '{ventricles}' is unknown; allowed: elastance, coupled")
@@ -421,6 +422,9 @@ class SysPulModel:
         self.ventricles = ventricles
         self.newton_tol = float(newton_tol)
         self.newton_max_iter = int(newton_max_iter)
+        #: elastance ventricles: ``t -> (y_LV, y_RV)`` in [0, 1] instead of the SPEC 7 y_v(t) (e.g. the shape of a
+        #: 3D heart's own activation, for a surrogate of it: :func:`heartpatch.surrogate.fitted_surrogate`)
+        self.ventricle_activation = ventricle_activation
         P = self.params
         # m_i of g_i = m_i x_i: what is time-differentiated in row i (0 marks an algebraic row)
         m = np.zeros(N_STATE)
@@ -449,12 +453,15 @@ class SysPulModel:
         """(E_at_l, E_at_r, E_v_l, E_v_r)(t) [kPa/mm^3], SPEC 7 (E_v only meaningful in elastance mode)."""
         P = self.params
         ya = y_at(t, P.t_ed, P.T)
-        yv = y_v(t, P.t_ed, P.t_es, P.T)
+        if self.ventricle_activation is None:
+            y_l = y_r = y_v(t, P.t_ed, P.t_es, P.T)
+        else:
+            y_l, y_r = self.ventricle_activation(t)
         return (
             elastance(ya, P.E_at_min_l, P.E_at_max_l),
             elastance(ya, P.E_at_min_r, P.E_at_max_r),
-            elastance(yv, P.E_v_min_l, P.E_v_max_l),
-            elastance(yv, P.E_v_min_r, P.E_v_max_r),
+            elastance(y_l, P.E_v_min_l, P.E_v_max_l),
+            elastance(y_r, P.E_v_min_r, P.E_v_max_r),
         )
 
     def _check_p_v(self, p_v):

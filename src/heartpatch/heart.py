@@ -456,6 +456,8 @@ def coupled_heartbeat(case: CaseConfig, heart: HeartModel) -> CoupledHeartbeat:
     circ = build_circulation(case)
     h = case.heartbeat
     stepping = TimeStepping(h.dt_active, h.dt_passive, h.dt_min)
-    return CoupledHeartbeat(
+    hb = CoupledHeartbeat(
         heart.mechanics, heart.solver, heart.alpha, build_activation(case, circ.params), circ, stepping
     )
+    hb.surrogate_activation = h.surrogate
+    return hb

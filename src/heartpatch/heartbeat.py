@@ -16,7 +16,6 @@ state is periodic (SPEC 7) or ``max_cycles``.
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -24,9 +23,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from heartpatch.activation import ActivationTable
-from heartpatch.circulation import IDX, P_VEN_SYS, V_V_L, V_V_R, SysPulModel, integrate, y_v
+from heartpatch.circulation import IDX, P_VEN_SYS, V_V_L, V_V_R, SysPulModel, integrate
 from heartpatch.errors import ConfigError, SolverError
-from heartpatch.surrogate import fit_elastance, plausible_fixed_point
+from heartpatch.surrogate import fit_elastance, fitted_surrogate, plausible_fixed_point
 
 
 @dataclass
@@ -137,6 +136,9 @@ class CoupledHeartbeat:
         #: from the last converged steps; the converged states agree to the solver tolerance (calibrated coarse
         #: heart, 3 beats: metrics within 5e-10), the quadratic one needs 17 % fewer Newton iterations
         self.predictor = "quadratic"
+        #: the surrogate's ventricles follow "activation" (default: the shape of this heart's alpha(t)) or "syspul"
+        #: (SPEC 7's y_v(t), the rule before: a fibrotic heart from the healthy state reached 1e-3 one beat later)
+        self.surrogate_activation = "activation"
         self.stops: list[float] = []  # times within the cycle (s) that steps must land on (field output)
         self.result = HeartbeatResult()
 
@@ -390,29 +392,10 @@ class CoupledHeartbeat:
         r.periodicity_errors.append(self.circ.periodicity_error(self.x, x_start, self.t, p_now, p_prev))
 
     def surrogate(self, fits: dict | None = None) -> SysPulModel:
-        """A 0D-only model of this circulation whose ventricles are elastances fitted to the last 3D cycle.
-
-        ``fits``: ``{"LV": (E_min, E_max, V_u), "RV": ...}`` to use instead (e.g. from :meth:`prefit_circulation`).
-        """
-        r = self.result
-        P = self.circ.params
-        if fits is None:
-            i0 = r.cycle_start_index[-1]
-            t = np.asarray(r.t[i0:]) - r.t[i0]
-            y = y_v(t, P.t_ed, P.t_es, P.T)
-            fits = {c: fit_elastance(t, r.p[c][i0:], r.V3d[c][i0:], y) for c in ("LV", "RV")}
-        params = dataclasses.replace(
-            P,
-            E_v_min_l=fits["LV"][0],
-            E_v_max_l=fits["LV"][1],
-            V_v_l_u=fits["LV"][2],
-            E_v_min_r=fits["RV"][0],
-            E_v_max_r=fits["RV"][1],
-            V_v_r_u=fits["RV"][2],
-        )
-        model = SysPulModel(params=params, valve=self.circ.valve, ventricles="elastance")
-        model.fits = fits
-        return model
+        """A 0D-only model of this circulation, its ventricles elastances fitted to the last 3D cycle or given as
+        ``fits`` (``{"LV": (E_min, E_max, V_u), "RV": ...}``), activated like :attr:`surrogate_activation` says
+        (:func:`heartpatch.surrogate.fitted_surrogate`)."""
+        return fitted_surrogate(self.circ, self.activation, self.result, fits, self.surrogate_activation)
 
     def _conserve_blood_volume(self, x: np.ndarray, reference: np.ndarray) -> np.ndarray:
         """Put any change of total blood volume of ``x`` against ``reference`` into the systemic veins."""

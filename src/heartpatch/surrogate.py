@@ -8,7 +8,14 @@ map with the surrogate's Jacobian and multi-secant corrections).
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
+
+from heartpatch.circulation import SysPulModel, y_v
+
+#: what activates a surrogate's elastance ventricles (:func:`fitted_surrogate`)
+SURROGATE_ACTIVATIONS = ("activation", "syspul")
 
 
 def fit_elastance(t, p, V, y) -> tuple[float, float, float]:
@@ -33,6 +40,54 @@ def fit_elastance(t, p, V, y) -> tuple[float, float, float]:
 
     sol = least_squares(r, [E_min0, E_max0, V_u0], bounds=([1e-10, 1e-10, 0.0], [np.inf, np.inf, V.min()]))
     return tuple(float(v) for v in sol.x)
+
+
+def activation_shape(activation, chamber: str):
+    """``t -> alpha(t) / max alpha`` of one ventricle of an :class:`~heartpatch.activation.ActivationTable`
+    (periodic, vectorised): the 3D heart's own activation as an elastance's y(t) in [0, 1]."""
+    t_tab, a = np.asarray(activation.t, dtype=float), np.asarray(activation.alpha[chamber], dtype=float)
+    peak = float(a.max()) if a.max() > 0 else 1.0
+
+    def y(t):
+        return np.interp(np.mod(t, activation.T), t_tab, a, period=activation.T) / peak
+
+    return y
+
+
+def fitted_surrogate(circ, activation, result, fits=None, shape: str = "activation") -> SysPulModel:
+    """A 0D-only model of the closed loop ``circ`` whose ventricles are time-varying elastances of a 3D heart.
+
+    ``fits``: ``{"LV": (E_min, E_max, V_u), "RV": ...}``, else fitted (:func:`fit_elastance`) to the last cycle of
+    ``result`` (a :class:`~heartpatch.heartbeat.HeartbeatResult`). ``shape`` = "activation" (default): each
+    ventricle's y(t) is the shape of the 3D heart's ``activation`` (:func:`activation_shape`), in the fit and in the
+    model, so the elastance contracts when the 3D heart does; "syspul": SPEC 7's y_v(t) of the 0D heart (the rule
+    before, whose timing differs from a calibrated alpha(t): the defect correction then needed one beat more to
+    1e-3 for a fibrotic heart started from the healthy state, and fitted the RV with V_u = 0).
+    """
+    if shape not in SURROGATE_ACTIVATIONS:
+        raise ValueError(f"surrogate activation must be one of {SURROGATE_ACTIVATIONS}, got {shape!r}")
+    P = circ.params
+    y = {c: activation_shape(activation, c) for c in ("LV", "RV")} if shape == "activation" else None
+    if fits is None:
+        i0 = result.cycle_start_index[-1]
+        t = np.asarray(result.t[i0:]) - result.t[i0]
+        fits = {}
+        for c in ("LV", "RV"):
+            y_c = y_v(t, P.t_ed, P.t_es, P.T) if y is None else y[c](t)
+            fits[c] = fit_elastance(t, result.p[c][i0:], result.V3d[c][i0:], y_c)
+    params = dataclasses.replace(
+        P,
+        E_v_min_l=fits["LV"][0],
+        E_v_max_l=fits["LV"][1],
+        V_v_l_u=fits["LV"][2],
+        E_v_min_r=fits["RV"][0],
+        E_v_max_r=fits["RV"][1],
+        V_v_r_u=fits["RV"][2],
+    )
+    shape_of = None if y is None else (lambda t: (y["LV"](t), y["RV"](t)))
+    model = SysPulModel(params=params, valve=circ.valve, ventricles="elastance", ventricle_activation=shape_of)
+    model.fits = fits
+    return model
 
 
 def corrected_fixed_point(S, y_k, z_k, history=(), change=None, tol: float = 1e-9, max_cycles: int = 200):

@@ -319,6 +319,13 @@ class HeartbeatConfig(Section):
         description="quasi-static runs: after each cycle that is not periodic, start the next from the fixed point "
         "of the defect-corrected 0D surrogate (quasi-Newton on the cycle map)",
     )
+    surrogate: Literal["activation", "syspul"] = Field(
+        "activation",
+        description="what activates the elastance ventricles of the 0D surrogate (prefit and between-beat "
+        "correction): 'activation', the shape of the heart's own alpha(t); 'syspul', SPEC 7's y_v(t) (the rule "
+        "before; a fibrotic heart from the healthy state then reached 1e-3 one beat later). Either reaches the "
+        "same periodic state: hashed as 'syspul'",
+    )
     start_state: Path | None = Field(
         None,
         description="a checkpoint (another run's checkpoint.npz, on any mesh: e.g. a coarser mesh of the same heart) "

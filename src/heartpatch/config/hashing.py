@@ -37,6 +37,7 @@ HASH_NEUTRAL: dict[tuple[str, ...], object] = {
     # solver paths of the same converged state (issue 13; also in HASH_AS)
     ("numerics", "jit"): "default",
     ("numerics", "refresh"): "iterations",
+    ("heartbeat", "surrogate"): "syspul",
     # a dynamic run from rest without a quasi-static lead-in (issue 14 item 5; quasi-static runs: HASH_AS_QUASISTATIC)
     ("heartbeat", "lead_in"): "none",
     # the first beat from another run's 0D state (issue 15: a finer mesh from a coarser one's periodic state)
@@ -55,6 +56,8 @@ HASH_AS: dict[tuple[str, ...], object] = {
     ("numerics", "acceleration"): "none",
     ("numerics", "jit"): "default",
     ("numerics", "refresh"): "iterations",
+    # the path to the periodic state, not the state (the periodicity uncertainty measures what is left)
+    ("heartbeat", "surrogate"): "syspul",
 }
 
 
