@@ -430,3 +430,16 @@ def test_a_first_beat_from_another_meshs_state_keeps_blood_and_starts_near_perio
     np.savez(bad, **arrays)
     with pytest.raises(ConfigError, match="0D state has"):
         start_from_state(make_heartbeat(cache=cache)[1], bad)
+
+
+def test_a_case_with_a_start_state_begins_there(one_beat, tmp_path):
+    """``heartbeat.start_state`` in a case: the run begins from that 0D state (no PV prefit) unless it resumes its
+    own checkpoint; a dynamic case needs its quasi-static lead-in for it."""
+    from heartpatch.run import prepare_run
+
+    _, _, ckpt, cache = one_beat
+    case = {**CASE, "heartbeat": {**CASE["heartbeat"], "start_state": str(ckpt)}}
+    run = prepare_run(CaseConfig.model_validate(case), tmp_path / "run", resume=False)
+    assert run.heartbeat.result.prefit["method"] == "start state" and not run.heartbeat.at_rest
+    with pytest.raises(ValueError, match="lead_in"):
+        CaseConfig.model_validate({**case, "heartbeat": {**case["heartbeat"], "mode": "dynamic", "lead_in": "none"}})
