@@ -22,6 +22,7 @@ Each run is a run directory ``OUT/<variant>_<rule>`` (resumed if interrupted). W
 from __future__ import annotations
 
 import argparse
+import copy
 import sys
 from pathlib import Path
 
@@ -44,8 +45,8 @@ def variant_case(resolution: str, name: str, rule: str, max_cycles: int) -> Case
     calibration = default_calibration_dir("default") / "healthy.toml"
     data, path = convergence.study_of([resolution], calibration)
     variant = convergence.level_study(data, path, resolution, [name]).variants[name]
-    cfg = dict(variant.config)
-    cfg["heartbeat"] = {**cfg["heartbeat"], "surrogate": rule, "max_cycles": max_cycles}
+    cfg = copy.deepcopy(variant.data)  # the case as given (a dump would set every key explicitly)
+    cfg.setdefault("heartbeat", {}).update(surrogate=rule, max_cycles=max_cycles)
     return CaseConfig.model_validate(cfg)
 
 
