@@ -123,10 +123,27 @@ def main() -> None:
                 f"| {lv['edv_ml']:.3f} ± {u['edv_ml']:.2g} | {lv['sv_ml']:.3f} ± {u['sv_ml']:.2g} "
                 f"| {lv['sw_j']:.4f} ± {u['sw_j']:.2g} |"
             )
-    lines.append(
-        "\nThe metrics are those of the last beat with the periodicity uncertainty (its change over that beat): the "
-        "two rules reach the same periodic state within it; what differs is the path there."
-    )
+    lines += [
+        "\nThe metrics are those of the last beat, with the periodicity uncertainty (their change over that beat). "
+        "Where the two rules ended, per variant: the largest difference of an LV metric, and that difference over the "
+        "sum of the two uncertainties, for the metric where that ratio is largest (above 1: the uncertainty does not cover the distance between two states that "
+        "are both periodic to the tolerance).\n",
+        "| variant | LV difference (relative) | metric | difference / (u_1 + u_2) |",
+        "|---|---|---|---|",
+    ]
+    for name, by_rule in rows.items():
+        if len(by_rule) < 2:
+            continue
+        a, b = (by_rule[r] for r in RULES)
+        rel = {k: abs(a["lv"][k] - b["lv"][k]) / abs(b["lv"][k]) for k in METRICS}
+        over = {
+            k: abs(a["lv"][k] - b["lv"][k]) / max(a["lv_uncertainty"][k] + b["lv_uncertainty"][k], 1e-300)
+            for k in METRICS
+        }
+        k = max(over, key=over.get)
+        ratio = over[k]
+        lines.append(f"| {name} | {rel[k]:.2e} | {k} | {ratio:.1f} |")
+        record["runs"][name]["largest_difference"] = {"metric": k, "relative": rel[k], "over_uncertainty": ratio}
     _common.write(f"periodic_start_{args.resolution}", record, "\n".join(lines) + "\n")
 
 
