@@ -38,7 +38,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from heartpatch.config import CaseConfig, read_toml_text, validate
+from heartpatch.config import CaseConfig, read_toml_text, resolve_paths, validate
 from heartpatch.design.sampling import Input, Space
 from heartpatch.errors import ConfigError
 from heartpatch.study.spec import base_case_path, deep_merge, nested, read_base_case
@@ -394,8 +394,6 @@ def parse_design(
     data: dict, source: str = "design", root: Path | None = None, preset: str | None = None, text: str = ""
 ) -> Design:
     """Validate a design dict and resolve its base case, inputs, outputs and questions."""
-    from heartpatch.study.spec import _resolve_paths
-
     spec: DesignFile = validate(DesignFile, data, source=source)
     root = Path(root) if root is not None else Path.cwd()
     meta = spec.design
@@ -414,7 +412,7 @@ def parse_design(
     sampling = validate(
         SamplingSpec, {**spec.sampling.model_dump(), **sampling_over}, source=f"{source}: sampling (preset {preset})"
     )
-    base = _resolve_paths(deep_merge(base, overrides), root)
+    base = resolve_paths(deep_merge(base, overrides), root)
     base.pop("name", None)
     base_case = validate(CaseConfig, base, source=f"{source}: [base]")
     if base_case.infarct is None:
