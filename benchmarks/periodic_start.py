@@ -3,8 +3,7 @@
 Between beats (and in the PV prefit before the first) a 0D surrogate of the 3D ventricles, time-varying elastances
 fitted to the last beat, moves the closed loop to its predicted periodic state (SPEC 7;
 :func:`heartpatch.surrogate.fitted_surrogate`). ``heartbeat.surrogate`` chooses what activates those elastances:
-"activation", the shape of the heart's own alpha(t) (the default), or "syspul", SPEC 7's y_v(t) of the 0D heart
-(the rule before). This runs, on one mesh with the stored calibration of the default heart (as the convergence
+"syspul", SPEC 7's y_v(t) of the 0D heart (the default), or "activation", the shape of the heart's own alpha(t). This runs, on one mesh with the stored calibration of the default heart (as the convergence
 study does), each variant with each rule to the periodic state (1e-3) and records the periodicity error of every
 beat, the beats needed and the metrics reached:
 

@@ -136,9 +136,10 @@ class CoupledHeartbeat:
         #: from the last converged steps; the converged states agree to the solver tolerance (calibrated coarse
         #: heart, 3 beats: metrics within 5e-10), the quadratic one needs 17 % fewer Newton iterations
         self.predictor = "quadratic"
-        #: the surrogate's ventricles follow "activation" (default: the shape of this heart's alpha(t)) or "syspul"
-        #: (SPEC 7's y_v(t), the rule before: a fibrotic heart from the healthy state reached 1e-3 one beat later)
-        self.surrogate_activation = "activation"
+        #: the surrogate's ventricles follow "syspul" (default: SPEC 7's y_v(t)) or "activation" (the shape of this
+        #: heart's alpha(t): a fibrotic heart from the healthy state reaches 1e-3 a beat sooner, but on the tiny P1
+        #: heart 1 and 2 ranks then end 1.2e-4 apart, so it is not the default yet)
+        self.surrogate_activation = "syspul"
         self.stops: list[float] = []  # times within the cycle (s) that steps must land on (field output)
         self.result = HeartbeatResult()
 

@@ -54,15 +54,15 @@ def activation_shape(activation, chamber: str):
     return y
 
 
-def fitted_surrogate(circ, activation, result, fits=None, shape: str = "activation") -> SysPulModel:
+def fitted_surrogate(circ, activation, result, fits=None, shape: str = "syspul") -> SysPulModel:
     """A 0D-only model of the closed loop ``circ`` whose ventricles are time-varying elastances of a 3D heart.
 
     ``fits``: ``{"LV": (E_min, E_max, V_u), "RV": ...}``, else fitted (:func:`fit_elastance`) to the last cycle of
-    ``result`` (a :class:`~heartpatch.heartbeat.HeartbeatResult`). ``shape`` = "activation" (default): each
-    ventricle's y(t) is the shape of the 3D heart's ``activation`` (:func:`activation_shape`), in the fit and in the
-    model, so the elastance contracts when the 3D heart does; "syspul": SPEC 7's y_v(t) of the 0D heart (the rule
-    before, whose timing differs from a calibrated alpha(t): the defect correction then needed one beat more to
-    1e-3 for a fibrotic heart started from the healthy state, and fitted the RV with V_u = 0).
+    ``result`` (a :class:`~heartpatch.heartbeat.HeartbeatResult`). ``shape`` = "syspul" (default): SPEC 7's y_v(t)
+    of the 0D heart, whose timing differs from a calibrated alpha(t) (the RV fit then comes out with V_u = 0);
+    "activation": each ventricle's y(t) is the shape of the 3D heart's ``activation`` (:func:`activation_shape`), in
+    the fit and in the model, so the elastance contracts when the 3D heart does (a fibrotic heart started from the
+    healthy state then reaches 1e-3 one beat sooner, benchmarks/results/periodic_start_coarse.md).
     """
     if shape not in SURROGATE_ACTIVATIONS:
         raise ValueError(f"surrogate activation must be one of {SURROGATE_ACTIVATIONS}, got {shape!r}")

@@ -320,11 +320,12 @@ class HeartbeatConfig(Section):
         "of the defect-corrected 0D surrogate (quasi-Newton on the cycle map)",
     )
     surrogate: Literal["activation", "syspul"] = Field(
-        "activation",
+        "syspul",
         description="what activates the elastance ventricles of the 0D surrogate (prefit and between-beat "
-        "correction): 'activation', the shape of the heart's own alpha(t); 'syspul', SPEC 7's y_v(t) (the rule "
-        "before; a fibrotic heart from the healthy state then reached 1e-3 one beat later). Either reaches the "
-        "same periodic state: hashed as 'syspul'",
+        "correction): 'syspul', SPEC 7's y_v(t) (default); 'activation', the shape of the heart's own alpha(t) (a "
+        "fibrotic heart from the healthy state reaches 1e-3 a beat sooner, benchmarks/results/periodic_start_coarse.md; "
+        "not the default while the tiny P1 heart ends 1.2e-4 apart on 1 and 2 ranks with it). Either converges to "
+        "the periodic state: hashed as 'syspul'",
     )
     start_state: Path | None = Field(
         None,
