@@ -277,8 +277,11 @@ def main() -> None:
     chosen, table = (
         pick_resolution(list(cost), cost, fr, fr_star, tol=args.tol, family=fr_levels) if cost else (None, {})
     )
+    missing = {lv: [n for n in variants if n not in values.get(lv, {})] for lv in levels}
+    missing = {lv: m for lv, m in missing.items() if m}
     record = {
         "benchmark": "mesh convergence of the paper study",
+        "incomplete": missing,  # level -> the variants not finished on it (no pick until every FR is on every level)
         "machine": _common.machine(),
         "commit": _common.commit(),
         "mode": args.mode,
@@ -305,6 +308,11 @@ def main() -> None:
         *(
             f"- {lv}: worst |FR - FR*| = {_fmt(t['worst'])} ({t['where']}) -> {'within' if t['within'] else 'not'}"
             for lv, t in table.items()
+        ),
+        *(
+            f"- {lv} is incomplete ({len(variants) - len(m)} of {len(variants)} variants; not yet: {', '.join(m)}): "
+            "an FR estimate needs every level of the family, so no mesh can be picked (inf) until these finish"
+            for lv, m in missing.items()
         ),
         *(
             f"- {lv}: started from the periodic 0D state of a coarser level: "
