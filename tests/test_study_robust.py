@@ -100,6 +100,12 @@ def _study_file(tmp_path: Path) -> Path:
     return toml
 
 
+def _interactive_signals() -> None:
+    """SIGINT as an interactive shell leaves it for a command (the default action), even when this test session
+    itself was started in the background of a non-interactive shell, which ignores SIGINT for its children."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _start(toml: Path, out: Path, log: Path, *extra: str) -> subprocess.Popen:
     """``heartpatch study`` as a shell starts it: its own process group (a SIGKILL to it is a shell's kill)."""
     with open(log, "w") as f:
@@ -108,6 +114,7 @@ def _start(toml: Path, out: Path, log: Path, *extra: str) -> subprocess.Popen:
             stdout=f,
             stderr=subprocess.STDOUT,
             start_new_session=True,
+            preexec_fn=_interactive_signals,
         )
 
 
