@@ -241,7 +241,6 @@ def main() -> None:
         starts = starts_of(level)
         if not args.no_run:
             run_level(data, path, level, variants, out, args.jobs, args.ranks_per_job, starts)
-            starts = starts_of(level)  # (the same: what ran warm stays warm)
         elif not (out / "study.json").is_file():
             print(f"    {level}: not started, left out")
             continue
