@@ -156,6 +156,10 @@ def level_values(out: Path, variants, study) -> dict:
         values[name] = {
             "dofs": m.get("dofs"),
             "cycles": m.get("cycles"),
+            # the path to the periodic state and its cost (solver totals over the whole run, start included)
+            "periodicity_errors": m.get("periodicity_errors"),
+            "seconds_per_cycle": m.get("seconds_per_cycle"),
+            "solver": {k: v for k, v in (m.get("solver") or {}).items() if not isinstance(v, list)},
             "metrics": {c: {k: rec["metrics"][c][k]["value"] for k in METRICS} for c in CHAMBERS},
             "periodicity": {c: {k: rec["metrics"][c][k]["uncertainty"] for k in METRICS} for c in CHAMBERS},
             "fr": {k: rec["fr"][k]["value"] for k in METRICS},
@@ -338,6 +342,30 @@ def main() -> None:
             lines.append(
                 f"| {name} | {label} | " + " | ".join(cells) + f" | {_fmt(x.value)} | {_fmt(x.order, 2)} | {x.status} "
                 f"| {_fmt(ref)} |"
+            )
+    lines += [
+        "",
+        "## Beats to the periodic state and their cost",
+        "",
+        "Periodicity error after each beat (SPEC 7), mean wall seconds per beat (on a shared machine: compare counts, "
+        "not seconds), factorizations of the tangent and Newton iterations per solve over the whole run.",
+        "",
+        "| variant | level | start | errors after beat 1, 2, ... | s per beat | factorizations | its per solve |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for name in variants:
+        for lv in levels:
+            v = values[lv].get(name)
+            if v is None or not v.get("periodicity_errors"):
+                continue
+            sol, spc = v["solver"], v["seconds_per_cycle"] or []
+            its = sol.get("iterations", 0) / sol["solves"] if sol.get("solves") else None
+            lines.append(
+                f"| {name} | {lv} | {'warm (' + warm[lv][name] + ')' if name in warm.get(lv, {}) else 'own'} "
+                f"| {', '.join(f'{e:.2g}' for e in v['periodicity_errors'])} "
+                f"| {sum(spc) / len(spc):.0f} | {sol.get('factorizations', '')} | {_fmt(its, 2)} |"
+                if spc
+                else f"| {name} | {lv} | | {', '.join(f'{e:.2g}' for e in v['periodicity_errors'])} | | | |"
             )
     lines += [
         "",
