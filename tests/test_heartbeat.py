@@ -14,6 +14,7 @@ from heartpatch.heart import build_activation, build_circulation, build_heart
 from heartpatch.heartbeat import CoupledHeartbeat, TimeStepping
 from heartpatch.surrogate import corrected_fixed_point
 from heartpatch.mechanics import GeneralizedAlpha
+from heartpatch.metrics import uncertainty_record
 from heartpatch.run import cycle_metrics, heartbeat_traces
 from heartpatch.units import KPA_TO_MMHG
 
@@ -312,6 +313,44 @@ def test_prefit_keeps_blood_volume_and_starts_near_the_periodic_state(one_beat, 
     _, rest = make_heartbeat(cache=cache)
     rest.run(max_cycles=1, prefit=False)
     assert hb_prefit.result.periodicity_errors[0] < 0.9 * rest.result.periodicity_errors[0]
+
+
+def test_the_surrogate_predicts_how_far_a_beat_is_from_the_periodic_state(one_beat):
+    """The periodicity part of the uncertainty (issue 14) is the larger of the last cycle's change and the distance
+    to the periodic state the fitted 0D surrogate predicts (:meth:`CoupledHeartbeat.predicted_distance`). From the
+    end of a first beat, two beats of the plain fixed-point iteration are run, then corrected beats to a state
+    periodic to 1e-6, the reference: the prediction after each plain beat is within 0.8-1.5x the true distance of
+    LV SV and EDV (measured: 1.12-1.14x, 3.98 mL and 1.70 mL of SV), and the uncertainty covers it."""
+    _, _, ckpt, cache = one_beat
+    _, hb = make_heartbeat(cache=cache)
+    hb.load(ckpt, resume=True)
+
+    def lv_metrics():
+        tr, i0 = heartbeat_traces(hb), hb.result.cycle_start_index[-1]
+        return cycle_metrics(tr, slice(i0, len(tr["t"])))["LV"]
+
+    plain = []
+    for _ in range(2):  # the plain iteration: each beat starts where the last ended
+        hb.run_cycle()
+        plain.append((lv_metrics(), *hb.predicted_distance()))
+    history = []
+    for _ in range(6):
+        if hb.result.periodicity_errors[-1] < 1e-6:
+            break
+        hb.correct_circulation(history=history)
+        history.append((hb._cycle_start_state, hb._cycle_end_state))
+        hb.run_cycle()
+    assert hb.result.periodicity_errors[-1] < 1e-6
+    ref = lv_metrics()
+    for k, (m, predicted, why) in enumerate(plain):
+        assert not why
+        for key in ("sv_ml", "edv_ml"):
+            true = abs(ref[key] - m[key])
+            assert true > 0.5, f"beat {k + 2} {key}: the test's premise, a beat well away from periodic"
+            assert 0.8 * true < predicted["LV"][key] < 1.5 * true, (k, key, true, predicted["LV"][key])
+    last, previous = plain[1][0], plain[0][0]
+    u = uncertainty_record({"LV": last}, {"LV": previous}, predicted={"LV": plain[1][1]["LV"]})["LV"]
+    assert all(u[key] >= abs(ref[key] - last[key]) for key in ("sv_ml", "edv_ml", "esv_ml"))
 
 
 def test_periodicity_error_compares_with_the_corrected_start(one_beat):

@@ -196,6 +196,15 @@ def test_cycle_change_and_the_sum_of_uncertainties():
     assert cycle_change(last, None) is None
     rec = uncertainty_record(last, None, "1 cycle(s) run")
     assert rec["LV"] is None and rec["RV"] is None and rec["unknown"] == "1 cycle(s) run"
+    # the surrogate's predicted distance to the periodic state raises a metric's u where it exceeds the change
+    pred = {c: {k: (1.0 if k == "sv_ml" else 0.0) for k in REPORTED} for c in ("LV", "RV")}
+    rec = uncertainty_record(last, prev, predicted=pred)
+    assert rec["LV"]["sv_ml"] == 1.0 and rec["LV"]["edv_ml"] == pytest.approx(0.25)
+    assert rec["RV"]["sv_ml"] == 1.0 and rec["RV"]["ef"] == pytest.approx(0.5)
+    assert rec["last_cycle_change"] == ch and rec["predicted_distance"] == pred
+    assert "surrogate predicts" in rec["method"] and "understate" not in rec["method"]
+    rec = uncertainty_record(last, prev, why_not="no predicted periodic state: ...")
+    assert rec["LV"] == ch["LV"] and "understate" in rec["method"] and rec["predicted_unknown"].startswith("no ")
     assert add_uncertainties(0.1, 0.2, 0.3) == pytest.approx(0.6)
     assert add_uncertainties(0.1, None) is None
 

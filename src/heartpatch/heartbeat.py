@@ -25,7 +25,7 @@ import numpy as np
 from heartpatch.activation import ActivationTable
 from heartpatch.circulation import IDX, P_VEN_SYS, V_V_L, V_V_R, SysPulModel, integrate
 from heartpatch.errors import ConfigError, SolverError
-from heartpatch.surrogate import fit_elastance, fitted_surrogate, plausible_fixed_point
+from heartpatch.surrogate import fit_elastance, fitted_surrogate, plausible_fixed_point, predicted_distance
 
 
 @dataclass
@@ -397,6 +397,17 @@ class CoupledHeartbeat:
         ``fits`` (``{"LV": (E_min, E_max, V_u), "RV": ...}``), activated like :attr:`surrogate_activation` says
         (:func:`heartpatch.surrogate.fitted_surrogate`)."""
         return fitted_surrogate(self.circ, self.activation, self.result, fits, self.surrogate_activation)
+
+    def predicted_distance(self) -> tuple[dict | None, str]:
+        """How far the last cycle's metrics are from the periodic state's, as the surrogate fitted to that cycle
+        predicts (:func:`heartpatch.surrogate.predicted_distance`); ``(None, why)`` if it cannot say."""
+        if getattr(self, "_cycle_end_state", None) is None:
+            return None, "the last cycle was not run by this process (a resumed run that had finished)"
+        S = self.surrogate()
+        y_k, z_k = self._cycle_start_state, self._cycle_end_state
+        return predicted_distance(
+            S, y_k, z_k, lambda a, b: S.periodicity_error(a, b, self.T), {"LV": V_V_L, "RV": V_V_R}
+        )
 
     def _conserve_blood_volume(self, x: np.ndarray, reference: np.ndarray) -> np.ndarray:
         """Put any change of total blood volume of ``x`` against ``reference`` into the systemic veins."""

@@ -224,8 +224,15 @@ def last_cycle(t, *traces, T: float):
 REPORTED = ("edv_ml", "esv_ml", "sv_ml", "ef", "sw_j", "p_peak_mmhg")
 
 UNCERTAINTY_METHOD = (
-    "periodicity: |m(last cycle) - m(previous cycle)| per metric; the uncertainties of two values are added "
-    "(worst case of errors with unknown sign)"
+    "periodicity: per metric the larger of |m(last cycle) - m(previous cycle)| and the distance to the periodic "
+    "state the fitted 0D surrogate predicts, |m(periodic) - m(last cycle)|; the uncertainties of two values are "
+    "added (worst case of errors with unknown sign)"
+)
+#: the method of a run without the surrogate's prediction (written before it was stored, or its fixed point failed)
+UNCERTAINTY_METHOD_CHANGE_ONLY = (
+    "periodicity: |m(last cycle) - m(previous cycle)| per metric (no predicted distance to the periodic state: "
+    "this can understate it by 1 / (1 - rho) for a mode contracting by rho per beat); the uncertainties of two "
+    "values are added (worst case of errors with unknown sign)"
 )
 
 
@@ -251,28 +258,41 @@ def cycle_metrics(traces: dict, sl: slice) -> dict:
 
 
 def cycle_change(last: dict, previous: dict | None) -> dict | None:
-    """The periodicity part of the uncertainty: |m(last cycle) - m(previous cycle)| of every reported metric of
-    each ventricle (``{"LV": {metric: u}, "RV": ...}``), or None without a previous cycle.
+    """|m(last cycle) - m(previous cycle)| of every reported metric of each ventricle (``{"LV": {metric: u},
+    "RV": ...}``), or None without a previous cycle.
 
     A run stops when its periodicity error (SPEC 7, the largest relative change of the 0D state over a cycle)
     is below the tolerance; the metrics then still move from cycle to cycle. For a geometric approach to the
-    periodic state with ratio r <= 1/2 per cycle, the last cycle's distance to the limit is at most this change,
-    so it is what the stopping rule allows (a lower bound on the numerical error: mesh and time step are apart).
+    periodic state with ratio r per cycle, the last cycle's distance to the limit is r / (1 - r) times this
+    change: at most the change for r <= 1/2, but 5.7x it for the systemic veins' r ~ 0.85 (two runs of the basic
+    patch ended 5.2x their summed changes apart, benchmarks/results/periodic_start_coarse.md). Hence the
+    surrogate's prediction next to it (:func:`uncertainty_record`).
     """
     if previous is None:
         return None
     return {c: {k: abs(float(last[c][k]) - float(previous[c][k])) for k in REPORTED} for c in last if c in previous}
 
 
-def uncertainty_record(last: dict, previous: dict | None, reason: str = "") -> dict:
-    """The ``uncertainty`` entry of ``metrics.json``: the method, the per-metric values (None if unknown) and why
-    they are unknown."""
+def uncertainty_record(last: dict, previous: dict | None, reason: str = "", predicted=None, why_not: str = "") -> dict:
+    """The ``uncertainty`` entry of ``metrics.json``, the periodicity part of the metrics' uncertainty.
+
+    Per metric the larger of the last cycle's change (:func:`cycle_change`) and ``predicted``, the distance to
+    the periodic state the run's 0D surrogate predicts (:func:`heartpatch.surrogate.predicted_distance`; None:
+    not known, ``why_not`` says why, and the change alone is used). Both are stored (``last_cycle_change``,
+    ``predicted_distance``). Without a previous cycle the uncertainty is unknown (None, ``reason``): a single
+    cycle from rest is too far from the periodic state for a linear prediction to be trusted.
+    """
     change = cycle_change(last, previous)
-    rec = {"method": UNCERTAINTY_METHOD, "LV": None, "RV": None}
+    rec = {"method": UNCERTAINTY_METHOD if predicted else UNCERTAINTY_METHOD_CHANGE_ONLY, "LV": None, "RV": None}
+    rec["last_cycle_change"], rec["predicted_distance"] = change, predicted
+    if not predicted and why_not:
+        rec["predicted_unknown"] = why_not
     if change is None:
         rec["unknown"] = reason or "no previous cycle"
-    else:
-        rec.update(change)
+        return rec
+    for c, u in change.items():
+        p = (predicted or {}).get(c) or {}
+        rec[c] = {k: max(v, float(p.get(k, 0.0))) for k, v in u.items()}
     return rec
 
 

@@ -561,19 +561,21 @@ class RunResult:
 
 def collect(run: RunState) -> RunResult:
     """The traces of the run and the summary of its last cycle: SPEC 9 metrics, those of the cycle before
-    (``metrics_previous_cycle``, None with one cycle) and their change (``uncertainty``,
-    :func:`heartpatch.metrics.uncertainty_record`), periodicity, cost, provenance."""
+    (``metrics_previous_cycle``, None with one cycle), the periodicity part of their uncertainty (``uncertainty``:
+    that change and the surrogate's predicted distance to the periodic state, :func:`heartpatch.metrics.uncertainty_record`),
+    periodicity, cost, provenance."""
     hbc, r = run.cfg.heartbeat, run.heartbeat.result
     traces = heartbeat_traces(run.heartbeat)
     i0 = r.cycle_start_index[-1]
     sl = slice(i0, len(traces["t"]))
     last = cycle_metrics(traces, sl)
     previous, why = previous_cycle_metrics(traces, r.cycle_start_index)
+    predicted, why_not = run.heartbeat.predicted_distance()
     summary = {
         "name": run.cfg.name,
         "metrics": last,
         "metrics_previous_cycle": previous,
-        "uncertainty": uncertainty_record(last, previous, why),
+        "uncertainty": uncertainty_record(last, previous, why, predicted, why_not),
         "cycles": len(r.cycle_start_index),
         "periodicity_errors": r.periodicity_errors,
         "periodic": bool(r.periodicity_errors and r.periodicity_errors[-1] < hbc.periodicity_tol),

@@ -12,7 +12,8 @@ import dataclasses
 
 import numpy as np
 
-from heartpatch.circulation import SysPulModel, y_v
+from heartpatch.circulation import SysPulModel, integrate, y_v
+from heartpatch.metrics import REPORTED
 
 #: what activates a surrogate's elastance ventricles (:func:`fitted_surrogate`)
 SURROGATE_ACTIVATIONS = ("activation", "syspul")
@@ -150,3 +151,34 @@ def plausible_fixed_point(S, y_k, z_k, history, change, volumes: dict[str, int],
         again = implausible_start(y, z_k, volumes)
         why = again and f"{why}; without the secants: {again}"
     return y, n, err, why
+
+
+def predicted_distance(surrogate: SysPulModel, y_k, z_k, change, volumes: dict[str, int], dt: float = 1e-3, **kw):
+    """How far the metrics of the 3D cycle that began at ``y_k`` (and ended at ``z_k``) are from those of the
+    periodic state, as the defect-corrected ``surrogate`` predicts it.
+
+    The periodic state of the coupled map ``F`` is predicted by the fixed point ``y*`` of the defect-corrected
+    surrogate cycle map (:func:`plausible_fixed_point`, no secants, so a resumed run predicts alike): to first
+    order ``y* - y_k = (I - J)^{-1} (F(y_k) - y_k)`` with the surrogate's Jacobian ``J`` of the cycle map. The
+    metrics then move by what they move in the surrogate between a cycle from ``y_k`` and one from ``y*``
+    (SPEC 9, valve events). Unlike the last cycle's change this sees the factor ``1 / (1 - rho)`` of a slowly
+    contracting mode (the systemic veins, rho ~ 0.85 per beat: 6.7x the last change for the plain iteration).
+
+    Returns ``({"LV": {metric: |change|}, "RV": ...}, "")``, or ``(None, why)`` if the fixed point is implausible.
+    """
+
+    def cycle(y):
+        return integrate(surrogate, y, t0=0.0, dt=dt, n_cycles=1)
+
+    def S(y):
+        return cycle(y).cycle_end_states[-1]
+
+    y_star, _, _, why = plausible_fixed_point(S, y_k, z_k, (), change, volumes, **kw)
+    if why:
+        return None, f"no predicted periodic state: {why}"
+    now, then = (cycle(y).ventricle_metrics(definition="valves") for y in (y_k, y_star))
+    out = {}
+    for c in ("LV", "RV"):
+        a, b = now[c].as_dict(), then[c].as_dict()
+        out[c] = {k: abs(float(b[k]) - float(a[k])) for k in REPORTED}
+    return out, ""

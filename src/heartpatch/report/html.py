@@ -31,7 +31,6 @@ from heartpatch.report.figures import (
     plot_recovery_vs_activation,
     render_fiber_stretch,
 )
-from heartpatch.metrics import UNCERTAINTY_METHOD
 from heartpatch.report.findings import (
     FR_METRICS,
     METRICS,
@@ -52,6 +51,7 @@ from heartpatch.report.uncertainty import (
     MeshUncertainty,
     study_mesh_uncertainty,
     model_uncertainties,
+    periodicity_method,
 )
 from heartpatch.study.spec import Study
 from heartpatch.study.store import read_run_json, read_study_json
@@ -323,7 +323,7 @@ def build_report(out: str | Path, mesh_file: str | Path | None = None) -> Path:
         {
             "pump_metrics": list(PUMP_METRICS),
             "uncertainty": {
-                "method": UNCERTAINTY_METHOD,
+                "method": periodicity_method(results),
                 "combination": "sum (worst case; errors of unknown sign)",
                 "mesh": mesh.source if mesh else MESH_NOT_ESTIMATED,
                 "paper": "exact: Table 3 gives no uncertainties",

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from heartpatch.metrics import UNCERTAINTY_METHOD
 from heartpatch.report.findings import FR_METRICS, METRICS, Finding, check_findings, metrics_rows
 from heartpatch.report.html import study_findings
 from heartpatch.report.results import collect_results
@@ -21,6 +20,7 @@ from heartpatch.report.uncertainty import (
     MESH_NOT_ESTIMATED,
     MeshUncertainty,
     model_uncertainties,
+    periodicity_method,
     study_mesh_uncertainty,
 )
 from heartpatch.study.spec import Study
@@ -68,7 +68,7 @@ def study_record(out: str | Path, mesh_file: str | Path | None = None, study: St
         "study": study.name,
         "preset": study.preset,
         "uncertainty": {
-            "method": UNCERTAINTY_METHOD,
+            "method": periodicity_method(results),
             "mesh": mesh.source if mesh else MESH_NOT_ESTIMATED,
             "mesh_table": mesh.as_dict() if mesh else None,
             "paper": "exact: Table 3 gives no uncertainties",

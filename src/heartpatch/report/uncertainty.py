@@ -2,9 +2,10 @@
 
 Each variant's metric m carries an uncertainty u(m), the sum of
 
-- the **periodicity part**, |m(last cycle) - m(previous cycle)| (:func:`heartpatch.metrics.cycle_change`, stored
-  in ``metrics.json`` by the run, or recomputed from ``traces.csv`` by :meth:`RunDirectory.uncertainty`); unknown
-  (None) for a run without a previous cycle;
+- the **periodicity part**, the larger of |m(last cycle) - m(previous cycle)| and the distance to the periodic
+  state the run's fitted 0D surrogate predicts (:func:`heartpatch.metrics.uncertainty_record`, stored in
+  ``metrics.json`` by the run; for results written before either was stored, the change alone, recomputed from
+  ``traces.csv`` by :meth:`RunDirectory.uncertainty`); unknown (None) for a run without a previous cycle;
 - the **mesh part**, from a table (:func:`read_mesh_uncertainty`): ``mesh_uncertainty.json`` in the study
   directory if there is one, else the table the mesh-convergence study (``benchmarks/convergence.py --store``)
   stored for the built-in heart the study runs on (:func:`mesh_uncertainty_for`); without either "mesh error not
@@ -31,7 +32,7 @@ from pathlib import Path
 
 from heartpatch.convergence import pair_key
 from heartpatch.errors import ConfigError
-from heartpatch.metrics import REPORTED, add_uncertainties, fractional_recovery_uncertainty
+from heartpatch.metrics import UNCERTAINTY_METHOD, REPORTED, add_uncertainties, fractional_recovery_uncertainty
 
 MESH_UNCERTAINTY_FILE = "mesh_uncertainty.json"
 """The optional mesh-uncertainty table in a study results directory (see :func:`read_mesh_uncertainty`)."""
@@ -231,15 +232,24 @@ def model_uncertainties(
     }
 
 
+def periodicity_method(results) -> str | list[str]:
+    """The method of the periodicity part (:data:`heartpatch.metrics.UNCERTAINTY_METHOD`) of the finished
+    ``results``: one text if they share it, else the distinct ones (a study with runs from before and after the
+    surrogate's prediction was stored)."""
+    methods = sorted({r.uncertainty.get("method", UNCERTAINTY_METHOD) for r in results.values() if r.uncertainty})
+    return methods[0] if len(methods) == 1 else (methods or UNCERTAINTY_METHOD)
+
+
 def uncertainty_status(result) -> str:
-    """How a finished variant's periodicity part was obtained ("last-cycle change", "... from traces.csv") or why
-    it is unknown; empty for variants that are not finished."""
+    """How a finished variant's periodicity part was obtained ("last-cycle change and predicted distance", "last-cycle
+    change", "... from traces.csv") or why it is unknown; empty for variants that are not finished."""
     rec = result.uncertainty
     if result.state != "done" or rec is None:
         return ""
     if rec.get("LV") is None:
         return f"unknown: {rec.get('unknown', 'no previous cycle')}"
-    return "last-cycle change" + (" (from traces.csv)" if rec.get("from") else "")
+    how = "last-cycle change" + (" and predicted distance" if rec.get("predicted_distance") else "")
+    return how + (" (from traces.csv)" if rec.get("from") else "")
 
 
 def fr_uncertainties(
