@@ -61,7 +61,16 @@ def summary(out: Path, name: str, rule: str, tol: float) -> dict | None:
         "seconds_per_cycle": sum(m["seconds_per_cycle"]) / len(m["seconds_per_cycle"]),
         "lv": {k: m["metrics"]["LV"][k] for k in METRICS},
         "lv_uncertainty": {k: m["uncertainty"]["LV"][k] for k in METRICS},
+        # its two parts (metrics.json of heartpatch >= caa429d): the last beat's change, the predicted distance
+        "lv_change": {k: (m["uncertainty"].get("last_cycle_change") or {}).get("LV", {}).get(k) for k in METRICS},
+        "lv_predicted": {
+            k: ((m["uncertainty"].get("predicted_distance") or {}).get("LV") or {}).get(k) for k in METRICS
+        },
     }
+
+
+def _g(x) -> str:
+    return "-" if x is None else f"{x:.2g}"
 
 
 def main() -> None:
@@ -74,6 +83,7 @@ def main() -> None:
     ap.add_argument("--max-cycles", type=int, default=8)
     ap.add_argument("--no-run", action="store_true", help="only write the record of the runs finished in --out")
     ap.add_argument("--remark", default="")
+    ap.add_argument("--name", default="", help="record name suffix: periodic_start_<resolution>[_<name>]")
     args = ap.parse_args()
     tol = 1e-3
     variants = [v for v in args.variants.split(",") if v]
@@ -109,8 +119,9 @@ def main() -> None:
         *([f"remark: {args.remark}\n"] if args.remark else []),
         "healthy from rest (PV prefit, then a corrected start after each beat); the others from the healthy "
         f"periodic state ({record['start']}). Periodicity error of each beat (SPEC 7); tolerance {tol:g}.\n",
-        "| variant | surrogate | error after beat 1, 2, ... | beats to 1e-3 | s per beat | LV EDV mL | LV SV mL | LV SW J |",
-        "|---|---|---|---|---|---|---|---|",
+        "| variant | surrogate | error after beat 1, 2, ... | beats to 1e-3 | s per beat | LV EDV mL | LV SV mL | LV SW J "
+        "| u(SV): change, predicted |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for name, by_rule in rows.items():
         for rule, s in by_rule.items():
@@ -120,10 +131,12 @@ def main() -> None:
             lines.append(
                 f"| {name} | {rule} | {errs} | {s['beats_to_tol'] or '-'} | {'' if spc is None else f'{spc:.0f}'} "
                 f"| {lv['edv_ml']:.3f} ± {u['edv_ml']:.2g} | {lv['sv_ml']:.3f} ± {u['sv_ml']:.2g} "
-                f"| {lv['sw_j']:.4f} ± {u['sw_j']:.2g} |"
+                f"| {lv['sw_j']:.4f} ± {u['sw_j']:.2g} | {_g(s['lv_change']['sv_ml'])}, {_g(s['lv_predicted']['sv_ml'])} |"
             )
     lines += [
-        "\nThe metrics are those of the last beat, with the periodicity uncertainty (their change over that beat). "
+        "\nThe metrics are those of the last beat, with the periodicity part of their uncertainty as the run stored it "
+        "(metrics.json: the larger of their change over that beat and the distance to the periodic state the fitted "
+        "surrogate predicts; runs before caa429d stored the change alone, '-' in the last column). "
         "Where the two rules ended, per variant: the largest difference of an LV metric, and that difference over the "
         "sum of the two uncertainties, for the metric where that ratio is largest (above 1: the uncertainty does not cover the distance between two states that "
         "are both periodic to the tolerance).\n",
@@ -143,7 +156,9 @@ def main() -> None:
         ratio = over[k]
         lines.append(f"| {name} | {rel[k]:.2e} | {k} | {ratio:.1f} |")
         record["runs"][name]["largest_difference"] = {"metric": k, "relative": rel[k], "over_uncertainty": ratio}
-    _common.write(f"periodic_start_{args.resolution}", record, "\n".join(lines) + "\n")
+    _common.write(
+        f"periodic_start_{args.resolution}" + (f"_{args.name}" if args.name else ""), record, "\n".join(lines) + "\n"
+    )
 
 
 if __name__ == "__main__":

@@ -320,7 +320,7 @@ def test_the_surrogate_predicts_how_far_a_beat_is_from_the_periodic_state(one_be
     to the periodic state the fitted 0D surrogate predicts (:meth:`CoupledHeartbeat.predicted_distance`). From the
     end of a first beat, two beats of the plain fixed-point iteration are run, then corrected beats to a state
     periodic to 1e-6, the reference: the prediction after each plain beat is within 0.8-1.5x the true distance of
-    LV SV and EDV (measured: 1.12-1.14x, 3.98 mL and 1.70 mL of SV), and the uncertainty covers it."""
+    LV SV and EDV (measured: 1.11-1.14x, 3.98 mL and 1.70 mL of SV), and the uncertainty covers it."""
     _, _, ckpt, cache = one_beat
     _, hb = make_heartbeat(cache=cache)
     hb.load(ckpt, resume=True)
