@@ -137,8 +137,8 @@ class CoupledHeartbeat:
         #: heart, 3 beats: metrics within 5e-10), the quadratic one needs 17 % fewer Newton iterations
         self.predictor = "quadratic"
         #: the surrogate's ventricles follow "syspul" (default: SPEC 7's y_v(t)) or "activation" (the shape of this
-        #: heart's alpha(t): a fibrotic heart from the healthy state reaches 1e-3 a beat sooner, but on the tiny P1
-        #: heart 1 and 2 ranks then end 1.2e-4 apart, so it is not the default yet)
+        #: heart's alpha(t): 1e-3 a beat or two sooner, but its basic patch then ends 10x further from periodic in
+        #: SV by the surrogate's prediction, benchmarks/results/periodic_start_coarse_predicted.md)
         self.surrogate_activation = "syspul"
         self.stops: list[float] = []  # times within the cycle (s) that steps must land on (field output)
         self.result = HeartbeatResult()

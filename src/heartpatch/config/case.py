@@ -324,7 +324,8 @@ class HeartbeatConfig(Section):
         description="what activates the elastance ventricles of the 0D surrogate (prefit and between-beat "
         "correction): 'syspul', SPEC 7's y_v(t) (default); 'activation', the shape of the heart's own alpha(t) (a "
         "fibrotic heart from the healthy state reaches 1e-3 a beat sooner, benchmarks/results/periodic_start_coarse.md; "
-        "not the default while the tiny P1 heart ends 1.2e-4 apart on 1 and 2 ranks with it). Either converges to "
+        "not the default: the basic patch then stops 10x further from periodic in SV by the surrogate's prediction, "
+        "periodic_start_coarse_predicted.md). Either converges to "
         "the periodic state: hashed as 'syspul'",
     )
     start_state: Path | None = Field(
