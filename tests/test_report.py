@@ -788,3 +788,29 @@ def test_the_paper_study_states_its_mesh_error_from_a_clean_checkout(preset, mon
     for name in ("healthy", "fibrotic", "basic", "surface"):
         assert table.get(name, "LV", "sv_ml") is not None, name
     assert table.get_fr("basic", "sv_ml") is not None and table.get_fr("surface", "sw_j") is not None
+
+
+def test_the_report_says_how_each_periodicity_part_was_obtained():
+    """A run that stored the surrogate's predicted distance, one that stored the change alone (written before the
+    prediction, or its fixed point failed), one with a single cycle: each variant's status says which, and the
+    study's method lists both methods when its runs mix them."""
+    from types import SimpleNamespace
+
+    from heartpatch.metrics import REPORTED, UNCERTAINTY_METHOD, UNCERTAINTY_METHOD_CHANGE_ONLY, uncertainty_record
+    from heartpatch.report.uncertainty import periodicity_method, uncertainty_status
+
+    last = {c: {k: 1.0 for k in REPORTED} for c in ("LV", "RV")}
+    prev = {c: {k: 1.1 for k in REPORTED} for c in ("LV", "RV")}
+    pred = {c: {k: 0.3 for k in REPORTED} for c in ("LV", "RV")}
+
+    def done(rec):
+        return SimpleNamespace(state="done", uncertainty=rec)
+
+    a, b = done(uncertainty_record(last, prev, predicted=pred)), done(uncertainty_record(last, prev))
+    c = done(uncertainty_record(last, None, "1 cycle(s) run", predicted=pred))
+    assert uncertainty_status(a) == "last-cycle change and predicted distance"
+    assert a.uncertainty["LV"]["sv_ml"] == pytest.approx(0.3)  # the prediction, larger than the 0.1 change
+    assert uncertainty_status(b) == "last-cycle change" and b.uncertainty["LV"]["sv_ml"] == pytest.approx(0.1)
+    assert uncertainty_status(c) == "unknown: 1 cycle(s) run" and c.uncertainty["LV"] is None
+    assert periodicity_method({"a": a}) == UNCERTAINTY_METHOD
+    assert periodicity_method({"a": a, "b": b}) == sorted([UNCERTAINTY_METHOD, UNCERTAINTY_METHOD_CHANGE_ONLY])
