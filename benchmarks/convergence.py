@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import hashlib
 import json
 import os
 import sys
@@ -40,6 +41,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _common  # noqa: E402
 
+from heartpatch.checkpoint import write_start_state  # noqa: E402
+from heartpatch.config.hashing import read_start_state  # noqa: E402
 from heartpatch.convergence import (  # noqa: E402
     CHAMBERS,
     METRICS,
@@ -48,7 +51,7 @@ from heartpatch.convergence import (  # noqa: E402
     pick_resolution,
 )
 from heartpatch.geometry.model import MESH_SIZE_FACTOR  # noqa: E402
-from heartpatch.report.record import study_record  # noqa: E402
+from heartpatch.report.record import findings_from_record, study_record  # noqa: E402
 from heartpatch.report.uncertainty import MESH_UNCERTAINTY_DIR_ENV, stored_mesh_uncertainty_path  # noqa: E402
 from heartpatch.study import parse_study, run_study, study_path, variant_run  # noqa: E402
 from heartpatch.study.store import finished_record, plan_study  # noqa: E402
@@ -108,10 +111,15 @@ def level_study(data: dict, path: Path, level: str, variants, starts: dict[str, 
     return study.select(list(variants))
 
 
-def warm_starts(data: dict, path: Path, root: Path, levels: list[str], level: str, variants) -> dict[str, Path]:
+def warm_starts(
+    data: dict, path: Path, root: Path, levels: list[str], level: str, variants, seeded: dict | None = None
+) -> dict[str, tuple[Path, str]]:
     """Which variants of ``level`` start from the periodic state of the same variant on the nearest coarser level
-    of ``levels`` (its 0D state; the heart inflated to its volumes): every variant finished there, except one this
-    level already computed or began from its own start (kept as it began, so a resumed study stays one study).
+    of ``levels`` (its 0D state; the heart inflated to its volumes), as ``name -> (start file, coarser level)``:
+    every variant finished there, except one this level already computed or began from its own start (kept as it
+    began, so a resumed study stays one study). A coarser level's variant finished here gives its checkpoint; one
+    taken from a record (``seeded``: level -> variant -> values with ``state_x``) its stored 0D state, written to
+    ``root/starts/<coarser>/<variant>.json`` (it hashes as the checkpoint it came from, so the variant is the same).
 
     Near the periodic state from the first beat, a variant needs fewer beats: the default heart's variants took 4-6
     from their own starts (PV prefit, or the healthy heart's state)."""
@@ -126,9 +134,53 @@ def warm_starts(data: dict, path: Path, root: Path, levels: list[str], level: st
         for coarser in reversed(before):
             ckpt = variant_run(root / coarser, name).checkpoint
             if finished_record(root / coarser, name) is not None and ckpt.is_file():
-                starts[name] = ckpt
+                starts[name] = (ckpt, coarser)
+                break
+            x = ((seeded or {}).get(coarser, {}).get(name) or {}).get("state_x")
+            if x is not None:
+                starts[name] = (write_start_state(root / "starts" / coarser / f"{name}.json", x), coarser)
                 break
     return starts
+
+
+def read_seed(record_path: Path, mode: str, calibration: Path) -> dict:
+    """The finished variants of a stored convergence record (``--record``): level -> variant -> values, for the
+    same mode and calibration. A record that names another calibration gives nothing; one that names none (written
+    before records named it) is taken as made with this one, and the summary says so."""
+    if not record_path.is_file():
+        print(f"record {record_path}: not found, every variant is run")
+        return {}
+    rec = json.loads(record_path.read_text())
+    if rec.get("mode") != mode:
+        print(f"record {record_path}: mode {rec.get('mode')!r}, not {mode!r}: nothing taken from it")
+        return {}
+    digest = rec.get("calibration_digest")
+    if digest is not None and digest != file_digest(calibration):
+        print(f"record {record_path}: made with another calibration ({rec.get('calibration')}): nothing taken")
+        return {}
+    values = {lv: dict(v) for lv, v in (rec.get("values") or {}).items()}
+    for vs in values.values():
+        for v in vs.values():
+            v.setdefault("commit", rec.get("commit"))
+    return {"values": values, "findings": rec.get("findings") or {}, "warm": rec.get("warm_starts") or {}}
+
+
+def file_digest(path: Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
+
+
+def seeded_variants(seed: dict, level: str, study, out: Path) -> dict:
+    """The variants of ``level`` taken from the record: there, not finished under ``out``, and the same variant
+    (the record's hash, where it has one, is this study's: same case, same start)."""
+    taken = {}
+    for name, v in (seed.get("values") or {}).get(level, {}).items():
+        if name not in study.variants or finished_record(out, name) is not None:
+            continue
+        if v.get("hash") is not None and v["hash"] != study.variants[name].hash:
+            print(f"    {level} {name}: the record's is another variant (hash differs), run again")
+            continue
+        taken[name] = v
+    return taken
 
 
 def run_level(data: dict, path: Path, level: str, variants, out: Path, jobs: int, ranks: int, starts=None):
@@ -152,8 +204,11 @@ def level_values(out: Path, variants, study) -> dict:
         rec = record["variants"].get(name)
         if rec is None or rec["state"] != "done":
             continue
-        m = variant_run(out, name).read_metrics()
+        run = variant_run(out, name)
+        m = run.read_metrics()
         values[name] = {
+            "hash": (finished_record(out, name) or {}).get("hash"),  # the variant (case and start) it is
+            "commit": _common.commit(),
             "dofs": m.get("dofs"),
             "cycles": m.get("cycles"),
             # the path to the periodic state and its cost (solver totals over the whole run, start included)
@@ -163,9 +218,35 @@ def level_values(out: Path, variants, study) -> dict:
             "metrics": {c: {k: rec["metrics"][c][k]["value"] for k in METRICS} for c in CHAMBERS},
             "periodicity": {c: {k: rec["metrics"][c][k]["uncertainty"] for k in METRICS} for c in CHAMBERS},
             "fr": {k: rec["fr"][k]["value"] for k in METRICS},
+            "fr_uncertainty": {k: rec["fr"][k]["uncertainty"] for k in METRICS},
             "paper": rec.get("paper") or {},  # Table 3 (LV SV, SW, EF, peak) and its FR, None where absent
+            # the periodic 0D state: a later run of this benchmark (--record) starts the next level from it
+            "state_x": read_start_state(run.checkpoint).tolist() if run.checkpoint.is_file() else None,
         }
     return values
+
+
+def merged_findings(study, values: dict) -> list[dict]:
+    """The findings of a level whose variants come partly from a record: recomputed from the values alone (each
+    metric's periodicity uncertainty; an FR's where the values carry it, else unknown)."""
+    record = {"variants": {}}
+    for name, v in values.items():
+        fr_u = v.get("fr_uncertainty") or {}
+        record["variants"][name] = {
+            "state": "done",
+            "metrics": {
+                c: {
+                    k: {"value": x, "uncertainty": v["periodicity"][c][k], "periodicity": v["periodicity"][c][k]}
+                    for k, x in v["metrics"][c].items()
+                }
+                for c in CHAMBERS
+            },
+            "fr": {k: {"value": x, "uncertainty": fr_u.get(k)} for k, x in v["fr"].items()},
+        }
+    return [
+        {"key": f.key, "verdict": f.verdict, "margin": f.as_dict().get("margin"), "statement": f.statement}
+        for f in findings_from_record(study, record)
+    ]
 
 
 def _value(v: dict, kind: str, chamber: str | None, key: str):
@@ -207,6 +288,13 @@ def main() -> None:
         help="every variant from its own start (PV prefit or start_from) instead of the periodic state of the same "
         "variant on the nearest coarser level (warm_starts)",
     )
+    ap.add_argument(
+        "--record",
+        type=Path,
+        help="a stored convergence record (e.g. benchmarks/results/convergence.json): a level's variant it holds "
+        "and --out has not finished is taken from it, not run, and its periodic 0D state warm-starts the next level, "
+        "so the study goes on across machines from the committed record (same mode and calibration)",
+    )
     ap.add_argument("--dry-run", action="store_true", help="print the plan and stop")
     ap.add_argument(
         "--no-run",
@@ -229,29 +317,39 @@ def main() -> None:
     data, path = study_of(levels, args.calibration, args.mode)
     root = args.out / args.mode
 
-    def starts_of(level):
-        return {} if args.no_warm_start else warm_starts(data, path, root, levels, level, variants)
-
-    if args.dry_run:
-        for level in levels:
-            study = level_study(data, path, level, variants, starts_of(level))
-            warm = [n for n, v in study.variants.items() if v.config["heartbeat"].get("start_state")]
-            print(f"{level} ({args.mode}): {', '.join(study.variants)} -> {root / level}; warm: {', '.join(warm)}")
-        return
-    values, findings, warm = {}, {}, {}
+    seed = read_seed(args.record, args.mode, args.calibration) if args.record else {}
+    values, findings, warm, seeded = {}, {}, {}, {}
     for level in levels:
         out = root / level
-        print(f"=== level {level} ({args.mode}): {len(variants)} variants -> {out}", flush=True)
-        starts = starts_of(level)
-        if not args.no_run:
-            run_level(data, path, level, variants, out, args.jobs, args.ranks_per_job, starts)
-        elif not (out / "study.json").is_file():
+        starts = {} if args.no_warm_start else warm_starts(data, path, root, levels, level, variants, seeded)
+        paths = {n: p for n, (p, _) in starts.items()}
+        seeded[level] = seeded_variants(seed, level, level_study(data, path, level, variants, paths), out)
+        to_run = [n for n in variants if n not in seeded[level]]
+        took = f"; from the record: {', '.join(seeded[level])}" if seeded[level] else ""
+        if args.dry_run:
+            warm_of = ", ".join(f"{n} ({c})" for n, (_, c) in starts.items() if n in to_run)
+            print(f"{level} ({args.mode}): run {', '.join(to_run) or 'nothing'} -> {out}{took}; warm: {warm_of}")
+            continue
+        print(f"=== level {level} ({args.mode}): {len(to_run)} variants -> {out}{took}", flush=True)
+        if to_run and not args.no_run:
+            run_level(data, path, level, to_run, out, args.jobs, args.ranks_per_job, paths)
+        local, study = {}, level_study(data, path, level, to_run, paths)
+        if to_run and (out / "study.json").is_file():
+            local = level_values(out, to_run, study)
+        elif not seeded[level]:
             print(f"    {level}: not started, left out")
             continue
-        study = level_study(data, path, level, variants, starts)
-        values[level] = level_values(out, variants, study)
-        warm[level] = {n: p.parent.parent.parent.name for n, p in starts.items() if n in values[level]}
-        findings[level] = level_findings(out, study)
+        values[level] = {n: local.get(n) or seeded[level][n] for n in variants if n in local or n in seeded[level]}
+        warm[level] = {n: c for n, (_, c) in starts.items() if n in local}
+        warm[level] |= {n: c for n, c in seed.get("warm", {}).get(level, {}).items() if n in seeded[level]}
+        if not seeded[level]:
+            findings[level] = level_findings(out, study)
+        elif not local:
+            findings[level] = seed["findings"].get(level, [])
+        else:
+            findings[level] = merged_findings(level_study(data, path, level, variants, paths), values[level])
+    if args.dry_run:
+        return
     levels = [lv for lv in levels if lv in values]
     family = [lv for lv in UNIFORM if lv in levels]
     est = estimate_levels(values, family, variants)
@@ -264,6 +362,7 @@ def main() -> None:
         geometry = LEVELS[level]["geometry"]
         table["mesh"] = {"kind": "biv", "degree": degree, **geometry}
         text = json.dumps(table, indent=2) + "\n"
+        root.mkdir(parents=True, exist_ok=True)
         (root / f"mesh_uncertainty_{level}.json").write_text(text)
         if args.store and set(geometry) != {"resolution"}:
             print(f"not stored: {level} is not a named resolution (a study on it names its own table)")
@@ -288,6 +387,10 @@ def main() -> None:
         "machine": _common.machine(),
         "commit": _common.commit(),
         "mode": args.mode,
+        "calibration": str(args.calibration),
+        "calibration_digest": file_digest(args.calibration),
+        # level -> the variants taken from an earlier record (--record; each value says its commit)
+        "from_record": {lv: sorted(v) for lv, v in seeded.items() if v and lv in values},
         "levels": levels,
         "values": values,
         "estimates": {
@@ -316,6 +419,11 @@ def main() -> None:
             f"- {lv} is incomplete ({len(variants) - len(m)} of {len(variants)} variants; not yet: {', '.join(m)}): "
             "an FR estimate needs every level of the family, so no mesh can be picked (inf) until these finish"
             for lv, m in missing.items()
+        ),
+        *(
+            f"- {lv}: taken from an earlier record (--record): "
+            + ", ".join(f"{n} (commit {values[lv][n].get('commit')})" for n in names)
+            for lv, names in record["from_record"].items()
         ),
         *(
             f"- {lv}: started from the periodic 0D state of a coarser level: "

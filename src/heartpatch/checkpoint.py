@@ -162,6 +162,18 @@ def inspect_checkpoint(path: str | Path) -> CheckpointInfo:
     return CheckpointInfo(path, fields, state, arrays)
 
 
+def write_start_state(path: str | Path, x, **about) -> Path:
+    """Write a 0D state alone as JSON (``{"x": [...], **about}``; floats round-trip exactly, so it hashes as the
+    checkpoint it came from, :func:`heartpatch.config.hashing.start_state_digest`), atomically; read back by
+    :func:`heartpatch.config.hashing.read_start_state`."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    text = json.dumps({"x": [float(v) for v in np.asarray(x, dtype=float)], **about}, indent=1) + "\n"
+    with atomic_file(path) as tmp:
+        Path(tmp).write_text(text)
+    return path
+
+
 def read_state(path: str | Path) -> dict:
     """The JSON part of a checkpoint's state (cheap: no fields are read); {} for an unreadable file."""
     try:

@@ -27,9 +27,9 @@ import numpy as np
 from mpi4py import MPI
 
 import heartpatch
-from heartpatch.checkpoint import load_checkpoint
 from heartpatch.circulation import V_V_L, V_V_R
 from heartpatch.config import CaseConfig, with_overrides, without_neutral_keys
+from heartpatch.config.hashing import read_start_state
 from heartpatch.errors import ConfigError, SolverError
 from heartpatch.heart import (
     HeartModel,
@@ -327,11 +327,12 @@ class RunState:
 def start_from_state(hb, path, steps: int = 6) -> dict:
     """The first beat from another run's 0D state (``heartbeat.start_state``), instead of the PV prefit.
 
-    Only the checkpoint's ``x`` is read, so any mesh's run serves (e.g. a coarser one of the same heart): the heart
+    Only the 0D state ``x`` is read (a checkpoint's, or a JSON file holding it alone:
+    :func:`heartpatch.config.hashing.read_start_state`), so any mesh's run serves (e.g. a coarser one of the same heart): the heart
     at rest is inflated to its ventricular volumes at t = 0 and the rest of the closed loop takes the state as it
     is, with its total blood volume (:meth:`~heartpatch.heartbeat.CoupledHeartbeat.start_at`). Quasi-static.
     """
-    y = np.asarray(load_checkpoint(path, {})["x"], dtype=float)
+    y = read_start_state(path)
     if y.shape != hb.x.shape:
         raise ConfigError(f"heartbeat.start_state {path}: its 0D state has {y.size} values, this model {hb.x.size}")
     for c in ("LV", "RV"):

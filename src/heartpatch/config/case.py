@@ -331,7 +331,7 @@ class HeartbeatConfig(Section):
     start_state: Path | None = Field(
         None,
         description="a checkpoint (another run's checkpoint.npz, on any mesh: e.g. a coarser mesh of the same heart) "
-        "whose 0D state the first beat starts from, the 3D heart inflated from rest to its ventricular volumes; "
+        "or a JSON file {\"x\": [...]} holding a 0D state alone, whose 0D state the first beat starts from, the 3D heart inflated from rest to its ventricular volumes; "
         "instead of the PV prefit (quasi-static) and of a study's start_from",
     )
     output_times: list[float] = Field(

@@ -8,7 +8,9 @@ calibration (tests/test_checkpoint.py pins two hashes).
 from __future__ import annotations
 
 import copy
+import json
 import hashlib
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -100,11 +102,32 @@ def without_neutral_keys(data: dict) -> dict:
     return data
 
 
+def read_start_state(path: str | Path) -> np.ndarray:
+    """The 0D state ``x`` that ``heartbeat.start_state`` names: a checkpoint's (``checkpoint.npz``; its fields are
+    not read, so any mesh's serves) or a JSON file ``{"x": [...], ...}`` holding a 0D state alone (one kept in a
+    benchmark record, :func:`heartpatch.checkpoint.write_start_state`); :class:`ConfigError` if it is neither."""
+    path = Path(path)
+    try:
+        if path.suffix == ".json":
+            x = json.loads(path.read_text())["x"]
+        else:
+            with np.load(path, allow_pickle=False) as data:
+                x = data["state__x"].copy()
+        x = np.asarray(x, dtype=float)
+    except (OSError, ValueError, KeyError, TypeError, EOFError, zipfile.BadZipFile, UnicodeDecodeError) as exc:
+        raise ConfigError(
+            f'{path} holds no 0D state: it is neither a heartpatch checkpoint nor a JSON file {{"x": [...]}} '
+            f"({type(exc).__name__}: {exc})"
+        ) from None
+    if x.ndim != 1 or x.size == 0 or not np.all(np.isfinite(x)):
+        raise ConfigError(f"{path}: its 0D state is not a finite vector (shape {x.shape})")
+    return x
+
+
 def start_state_digest(path: str | Path) -> str:
     """The hash of a checkpoint's 0D state (``heartbeat.start_state`` is hashed by what it holds, not its path)."""
     try:
-        with np.load(path) as data:
-            x = np.ascontiguousarray(data["state__x"], dtype=float)
-    except (OSError, KeyError, ValueError) as exc:
-        raise ConfigError(f"heartbeat.start_state: {path} is not a heartpatch checkpoint ({exc})") from None
+        x = np.ascontiguousarray(read_start_state(path), dtype=float)
+    except ConfigError as exc:
+        raise ConfigError(f"heartbeat.start_state: {exc}") from None
     return "x:" + hashlib.sha256(x.tobytes()).hexdigest()[:16]
