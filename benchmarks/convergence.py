@@ -170,8 +170,9 @@ def file_digest(path: Path) -> str:
 
 
 def seeded_variants(seed: dict, level: str, study, out: Path) -> dict:
-    """The variants of ``level`` taken from the record: there, not finished under ``out``, and the same variant
-    (the record's hash, where it has one, is this study's: same case, same start)."""
+    """The variants of ``level`` taken from the record: there, not finished under ``out``, the same variant (the
+    record's hash, where it has one, is this study's: same case, same start), and no variant run here starts from
+    its state (``start_from``; a warm start, ``heartbeat.start_state``, replaces that)."""
     taken = {}
     for name, v in (seed.get("values") or {}).get(level, {}).items():
         if name not in study.variants or finished_record(out, name) is not None:
@@ -180,6 +181,11 @@ def seeded_variants(seed: dict, level: str, study, out: Path) -> dict:
             print(f"    {level} {name}: the record's is another variant (hash differs), run again")
             continue
         taken[name] = v
+    # a variant run here that starts from another one's state (start_from) needs that one finished here
+    for name, var in study.variants.items():
+        if name not in taken and var.start_from in taken:
+            print(f"    {level} {var.start_from}: run again here, {name} starts from its state (start_from)")
+            del taken[var.start_from]
     return taken
 
 

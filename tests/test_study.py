@@ -621,6 +621,16 @@ def test_a_start_state_replaces_start_from_and_is_hashed_by_what_it_holds(tmp_pa
     s = basic(a)
     assert s.variants["basic"].start_from is None and s.variants["basic"].start_hash is None
     assert s.variants["basic"].hash == basic(b).variants["basic"].hash  # the same state elsewhere
+    from heartpatch.checkpoint import write_start_state
+    from heartpatch.config.hashing import read_start_state
+
+    alone = write_start_state(tmp_path / "x.json", x, source="a benchmark record")
+    assert np.array_equal(read_start_state(alone), x)  # the floats round-trip exactly
+    assert basic(alone).variants["basic"].hash == s.variants["basic"].hash  # the 0D state alone, hashed alike
+    for bad, why in (("{}", "holds no 0D state"), ('{"x": []}', "not a finite vector"), ("[1", "holds no 0D state")):
+        (tmp_path / "bad.json").write_text(bad)
+        with pytest.raises(ConfigError, match=why):
+            read_start_state(tmp_path / "bad.json")
     assert s.variants["basic"].hash != basic(c).variants["basic"].hash  # another state
     assert s.variants["basic"].hash != study_of(text).variants["basic"].hash
     assert s.variants["healthy"].hash == study_of(text).variants["healthy"].hash  # the others as they were
