@@ -636,3 +636,27 @@ def test_a_start_state_replaces_start_from_and_is_hashed_by_what_it_holds(tmp_pa
     assert s.variants["healthy"].hash == study_of(text).variants["healthy"].hash  # the others as they were
     with pytest.raises(ConfigError, match="start_state: file not found"):
         basic(tmp_path / "missing.npz")
+
+
+def test_a_case_is_hashed_by_what_its_files_hold_not_where_they_lie(tmp_path):
+    """A case's input files (here the calibrated activation table) enter its hash by their content: a checkout moved
+    elsewhere, or a copy of the file, keeps every cached result and every hash in a benchmark record valid; another
+    table is another case."""
+    import shutil
+
+    from heartpatch.calibration import default_calibration_dir
+    from heartpatch.config import load_case
+    from heartpatch.run import case_hash
+
+    cfg = load_case(default_calibration_dir("coarse") / "healthy.toml")
+    assert cfg.activation.table is not None and cfg.activation.table.is_file()
+    copy = tmp_path / "elsewhere" / "activation.csv"
+    copy.parent.mkdir()
+    shutil.copy(cfg.activation.table, copy)
+    moved = cfg.model_copy(update={"activation": cfg.activation.model_copy(update={"table": copy})})
+    assert case_hash(moved) == case_hash(cfg)
+    lines = copy.read_text().splitlines()
+    i = next(k for k, line in enumerate(lines) if line[:1].isdigit())
+    lines[i] = lines[i].rstrip() + "1"  # one more digit in one number
+    copy.write_text("\n".join(lines) + "\n")
+    assert case_hash(moved) != case_hash(cfg)

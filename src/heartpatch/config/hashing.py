@@ -42,6 +42,8 @@ HASH_NEUTRAL: dict[tuple[str, ...], object] = {
     ("heartbeat", "surrogate"): "syspul",
     # a dynamic run from rest without a quasi-static lead-in (issue 14 item 5; quasi-static runs: HASH_AS_QUASISTATIC)
     ("heartbeat", "lead_in"): "none",
+    # the phase steps as they are, no landing on valve openings (issue 13)
+    ("heartbeat", "valve_openings"): "step",
     # the first beat from another run's 0D state (issue 15: a finer mesh from a coarser one's periodic state)
     ("heartbeat", "start_state"): None,
     # how the heart is held: the paper's clamped base and no springs (issue 16)
@@ -99,7 +101,29 @@ def without_neutral_keys(data: dict) -> dict:
     beat = data.get("heartbeat")
     if isinstance(beat, dict) and beat.get("start_state"):  # what starts the run, wherever the file lies
         beat["start_state"] = start_state_digest(beat["start_state"])
+    for path in INPUT_FILES:  # the files a case reads, by what they hold: a moved checkout keeps its hashes
+        table, key = _table_of(data, path)
+        if table is not None and table.get(key):
+            table[key] = file_digest(table[key])
     return data
+
+
+#: The input files of a case, hashed by their content (:func:`file_digest`), not by where they lie.
+INPUT_FILES: tuple[tuple[str, ...], ...] = (
+    ("geometry", "path"),
+    ("geometry", "boundary_path"),
+    ("fibers", "path"),
+    ("fibers", "sheet_path"),
+    ("activation", "table"),
+)
+
+
+def file_digest(path: str | Path) -> str:
+    """``sha256:<16 hex>`` of a file's bytes; the path itself if the file cannot be read (validation says why)."""
+    try:
+        return "sha256:" + hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
+    except OSError:
+        return str(path)
 
 
 def read_start_state(path: str | Path) -> np.ndarray:
