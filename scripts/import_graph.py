@@ -37,6 +37,7 @@ LAYERS: dict[str, int] = {
     "constitutive": 1,
     "metrics": 1,
     "surrogate": 1,
+    "timestepping": 1,
     "jit": 1,
     "convergence": 1,
     # 2: the mesh, and the run directory's file contract

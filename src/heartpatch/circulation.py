@@ -448,6 +448,26 @@ class SysPulModel:
     def coupled(self) -> bool:
         return self.ventricles == "coupled"
 
+    def opening_fraction(self, x_prev, x_n, x_np1, dt_prev: float, dt: float) -> float | None:
+        """Where in the step t_n -> t_n + dt the first valve that opened in it opened, as a fraction of dt.
+
+        A valve is open while its flow is positive (either valve law). An opening makes the valve flow jump (the
+        ventricle joins its outflow or inflow compartment), so a step across one integrates a jump and the time
+        integration drops to first order. The opening time is found by extrapolating the valve's closed-side
+        pressure drop ``dp = q R_max`` linearly from ``t_{n-1}``, ``t_n`` (states ``x_prev``, ``x_n``, ``dt_prev``
+        apart) to zero. None if no valve opened in the step or the drop was not rising towards zero.
+        """
+        R = self.params.R_valve_max
+        found = []
+        for i in (Q_MV, Q_AV, Q_TV, Q_PV):
+            if not (x_n[i] <= 0.0 < x_np1[i]):
+                continue
+            dp_prev, dp_n = R * x_prev[i], R * x_n[i]
+            rate = (dp_n - dp_prev) / dt_prev
+            if rate > 0.0:
+                found.append(min(-dp_n / rate / dt, 1.0))
+        return min(found) if found else None
+
     # ---------------------------------------------------------------- chambers
     def elastances(self, t):
         """(E_at_l, E_at_r, E_v_l, E_v_r)(t) [kPa/mm^3], SPEC 7 (E_v only meaningful in elastance mode)."""

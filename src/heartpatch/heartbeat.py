@@ -10,8 +10,9 @@ is condensed into the 2x2 multiplier block of the bordered tangent.
 
 Time step: ``dt_active`` while the ventricles contract and relax (the activation window plus margins, where
 the valves open and close), ``dt_passive`` in diastole; a failed step is retried with half the step (down to
-``dt_min``) from the last converged state, after which the step grows back. Cycles are run until the 0D
-state is periodic (SPEC 7) or ``max_cycles``.
+``dt_min``) from the last converged state, after which the step grows back; optionally a step across a valve
+opening is taken again to end at it (:mod:`heartpatch.timestepping`). Cycles are run until the 0D state is periodic
+(SPEC 7) or ``max_cycles``.
 """
 
 from __future__ import annotations
@@ -26,35 +27,9 @@ from heartpatch.activation import ActivationTable
 from heartpatch.circulation import IDX, P_VEN_SYS, V_V_L, V_V_R, SysPulModel, integrate
 from heartpatch.errors import ConfigError, SolverError
 from heartpatch.surrogate import fit_elastance, fitted_surrogate, plausible_fixed_point, predicted_distance
+from heartpatch.timestepping import TimeStepping, ValveOpening
 
-
-@dataclass
-class TimeStepping:
-    """Step sizes (s) of the coupled heartbeat.
-
-    Attributes
-    ----------
-    dt_active : float
-        Step during contraction and relaxation (``[t_ed - margin, t_end_twitch + margin]``).
-    dt_passive : float
-        Step during diastolic filling.
-    dt_min : float
-        Smallest step the automatic cut-back may take before giving up.
-    margin : float
-        Time added on both sides of the activation window, s.
-    """
-
-    dt_active: float = 5e-3
-    dt_passive: float = 2e-2
-    dt_min: float = 2.5e-4
-    margin: float = 0.03
-
-    def __post_init__(self):
-        if not (0 < self.dt_min <= self.dt_active <= self.dt_passive):
-            raise ConfigError(
-                "time stepping needs 0 < dt_min <= dt_active <= dt_passive "
-                f"(got {self.dt_min}, {self.dt_active}, {self.dt_passive})"
-            )
+__all__ = ["CoupledHeartbeat", "HeartbeatResult", "TimeStepping"]
 
 
 @dataclass
@@ -71,6 +46,7 @@ class HeartbeatResult:
     periodicity_errors: list[float] = field(default_factory=list)
     cycle_seconds: list[float] = field(default_factory=list)
     step_cuts: int = 0
+    landings: int = 0  # steps taken again to end at a valve opening (TimeStepping.land_openings)
     prefit: dict | None = None
     acceleration: dict | None = None
 
@@ -132,6 +108,7 @@ class CoupledHeartbeat:
         self.at_rest = True  # False once a checkpoint was loaded
         self._previous = None  # (u, p, dt) of the step before the current state, for the predictor
         self._before_previous = None  # (u, p, dt) of the step before that (quadratic predictor)
+        self._x_previous = ()  # (0D state at the start of the last step,): where a valve opening is extrapolated from
         #: "quadratic" (default) or "linear" (the earlier default) extrapolation in time of u and the pressures
         #: from the last converged steps; the converged states agree to the solver tolerance (calibrated coarse
         #: heart, 3 beats: metrics within 5e-10), the quadratic one needs 17 % fewer Newton iterations
@@ -175,7 +152,7 @@ class CoupledHeartbeat:
         hist = self.mech.dynamics.history() if self.mech.dynamics is not None else None
         return self.mech.u.x.array.copy(), self.mech.pressures(), self.x.copy(), hist
 
-    def _restore(self, saved):
+    def _restore(self, saved, fresh: bool = True):
         self._previous = self._before_previous = None
         u, p, x, hist = saved
         self.mech.u.x.array[:] = u
@@ -184,10 +161,12 @@ class CoupledHeartbeat:
         self.x = x
         if hist is not None:
             self.mech.dynamics.restore(hist)
-        self.solver.invalidate_jacobian()
+        if fresh:  # a failed step's tangent is no start; a converged one's serves the step taken again
+            self.solver.invalidate_jacobian()
 
-    def step(self, dt: float) -> int:
-        """One monolithic 3D-0D step of size ``dt`` from the current state; returns Newton iterations."""
+    def step(self, dt: float, landing: float | None = None) -> int:
+        """One monolithic 3D-0D step of size ``dt`` from the current state; returns Newton iterations. With
+        ``stepping.land_openings``, a step (not itself a ``landing``) across a valve opening raises ``ValveOpening``."""
         t_new = self.t + dt
         for c in ("LV", "RV"):
             self.alpha[c].value = self.activation(t_new, c)
@@ -210,6 +189,10 @@ class CoupledHeartbeat:
         its = self.solver.solve(["LV", "RV"], target)
         p = self.mech.pressures()
         final = self.circ.coupled_step(x_n, t_n, dt, (p["LV"], p["RV"]), theta=theta, guess=last.get("x"))
+        if self.stepping.land_openings and landing is None and self._previous is not None and self._x_previous:
+            f = self.circ.opening_fraction(self._x_previous[0], x_n, final.state_np1, self._previous[2], dt)
+            if f is not None and f < 0.9 and f * dt >= self.stepping.dt_min:
+                raise ValveOpening(f * dt)  # taken again, to end at the valve opening (run_cycle)
         if self.mech.min_jacobian() <= 0:
             raise SolverError("an element inverted (det F <= 0)")
         V = self.mech.cavity_volumes()
@@ -220,6 +203,7 @@ class CoupledHeartbeat:
         self.first_step = False
         self._before_previous = self._previous
         self._previous = (u_n, p_n, dt)
+        self._x_previous = (x_n,)
         if self.mech.dynamics is not None:
             self.mech.dynamics.advance(self.mech.pressures())
         if self.mech.boundary is not None:
@@ -284,7 +268,7 @@ class CoupledHeartbeat:
         state["cycle_start_index"] = np.asarray(r.cycle_start_index, dtype=int)
         state["periodicity_errors"] = np.asarray(r.periodicity_errors, dtype=float)
         state["cycle_seconds"] = np.asarray(r.cycle_seconds, dtype=float)
-        state["step_cuts"] = int(r.step_cuts)
+        state["step_cuts"], state["landings"] = int(r.step_cuts), int(r.landings)
         save_checkpoint(path, fields, state, self.mech.geometry.mesh.comm)
 
     def load(self, path, resume: bool = False) -> dict:
@@ -333,7 +317,7 @@ class CoupledHeartbeat:
             r.cycle_start_index = [int(v) for v in state["cycle_start_index"]]
             r.periodicity_errors = [float(v) for v in state["periodicity_errors"]]
             r.cycle_seconds = [float(v) for v in state["cycle_seconds"]]
-            r.step_cuts = int(state.get("step_cuts", 0))
+            r.step_cuts, r.landings = int(state.get("step_cuts", 0)), int(state.get("landings", 0))
             self.t = len(r.cycle_start_index) * self.T
         return state
 
@@ -364,15 +348,20 @@ class CoupledHeartbeat:
         t_start = time.perf_counter()
         t_end = (round(self.t / self.T) + 1) * self.T
         s = self.stepping
-        scale = 1.0
+        scale, landing = 1.0, None
         while self.t < t_end - 1e-10:
-            dt = min(self.nominal_dt(self.t) * scale, t_end - self.t)
-            saved = self._save()
+            dt = landing or min(self.nominal_dt(self.t) * scale, t_end - self.t)
+            saved, history = self._save(), (self._previous, self._before_previous, self.first_step)
             try:
-                its = self.step(dt)
+                its = self.step(dt, landing)
+            except ValveOpening as event:  # the state before the step, its predictor history and its tangent
+                self._restore(saved, fresh=False)
+                self._previous, self._before_previous, self.first_step = history
+                landing, r.landings = event.dt, r.landings + 1
+                continue
             except SolverError as exc:
                 self._restore(saved)
-                r.step_cuts += 1
+                r.step_cuts, landing = r.step_cuts + 1, None
                 if dt * 0.5 < s.dt_min:
                     raise SolverError(
                         f"heartbeat failed at t = {self.t + dt:.4f} s (cycle {len(r.cycle_start_index)}, "
@@ -380,7 +369,7 @@ class CoupledHeartbeat:
                     ) from exc
                 scale *= 0.5
                 continue
-            scale = min(1.0, scale * 2.0)
+            scale, landing = min(1.0, scale * 2.0), None
             p, V = self.mech.pressures(), self.mech.cavity_volumes()
             r.record(self.t, p, V, {c: float(self.alpha[c].value) for c in ("LV", "RV")}, self.x, its)
             if progress is not None:

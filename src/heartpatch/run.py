@@ -584,6 +584,7 @@ def collect(run: RunState) -> RunResult:
         "steps_last_cycle": len(traces["t"]) - 1 - i0,
         "newton_iterations_per_step_last_cycle": float(np.mean(r.newton_iterations[i0 + 1 :])),
         "step_cuts": r.step_cuts,
+        "valve_landings": r.landings,
         "dofs": run.dofs,
         "activation": run.activation.source,
         "solver": run.heart.solver.stats.as_dict(),

@@ -300,6 +300,9 @@ class HeartbeatConfig(Section):
     dt_active: float = Field(5e-3, gt=0, le=0.1, description="s, during contraction/relaxation")
     dt_passive: float = Field(2e-2, gt=0, le=0.2, description="s, during diastolic filling")
     dt_min: float = Field(2.5e-4, gt=0, description="s, smallest step of the automatic cut-back")
+    valve_openings: Literal["step", "land"] = Field(
+        "step", description="'land': a step across a valve opening is taken again to end at it (timestepping)"
+    )
     lead_in: Literal["quasistatic", "none"] = Field(
         "quasistatic",
         description="dynamic runs not started from a checkpoint: first the same case quasi-static to its periodic "
@@ -330,9 +333,9 @@ class HeartbeatConfig(Section):
     )
     start_state: Path | None = Field(
         None,
-        description="a checkpoint (another run's checkpoint.npz, on any mesh: e.g. a coarser mesh of the same heart) "
-        "or a JSON file {\"x\": [...]} holding a 0D state alone, whose 0D state the first beat starts from, the 3D heart inflated from rest to its ventricular volumes; "
-        "instead of the PV prefit (quasi-static) and of a study's start_from",
+        description="the 0D state the first beat starts from, the heart at rest inflated to its ventricular volumes, "
+        "instead of the PV prefit and of a study's start_from: a checkpoint.npz of another run (any mesh, e.g. a "
+        'coarser one of the same heart) or a JSON file {"x": [...]} holding the state alone',
     )
     output_times: list[float] = Field(
         default_factory=lambda: [0.0, 0.2, 0.3, 0.4, 0.6],
