@@ -455,7 +455,7 @@ class SysPulModel:
         ventricle joins its outflow or inflow compartment), so a step across one integrates a jump and the time
         integration drops to first order. The opening time is found by extrapolating the valve's closed-side
         pressure drop ``dp = q R_max`` linearly from ``t_{n-1}``, ``t_n`` (states ``x_prev``, ``x_n``, ``dt_prev``
-        apart) to zero. None if no valve opened in the step or the drop was not rising towards zero.
+        apart) to zero, at most 1. None if no valve opened in the step; 0 if one did but its drop was not rising.
         """
         R = self.params.R_valve_max
         found = []
@@ -464,8 +464,7 @@ class SysPulModel:
                 continue
             dp_prev, dp_n = R * x_prev[i], R * x_n[i]
             rate = (dp_n - dp_prev) / dt_prev
-            if rate > 0.0:
-                found.append(min(-dp_n / rate / dt, 1.0))
+            found.append(min(-dp_n / rate / dt, 1.0) if rate > 0.0 else 0.0)
         return min(found) if found else None
 
     # ---------------------------------------------------------------- chambers

@@ -191,8 +191,8 @@ class CoupledHeartbeat:
         final = self.circ.coupled_step(x_n, t_n, dt, (p["LV"], p["RV"]), theta=theta, guess=last.get("x"))
         if self.stepping.land_openings and landing is None and self._previous is not None and self._x_previous:
             f = self.circ.opening_fraction(self._x_previous[0], x_n, final.state_np1, self._previous[2], dt)
-            if f is not None and f < 0.9 and f * dt >= self.stepping.dt_min:
-                raise ValveOpening(f * dt)  # taken again, to end at the valve opening (run_cycle)
+            if f is not None and (shorter := self.stepping.landing(f if f > 0 else None, dt)) is not None:
+                raise ValveOpening(shorter)  # taken again, to end at the valve opening (run_cycle)
         if self.mech.min_jacobian() <= 0:
             raise SolverError("an element inverted (det F <= 0)")
         V = self.mech.cavity_volumes()

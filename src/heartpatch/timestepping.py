@@ -47,6 +47,15 @@ class TimeStepping:
     margin: float = 0.03
     land_openings: bool = False
 
+    def landing(self, f: float | None, dt: float) -> float | None:
+        """The step to take again instead of a step ``dt`` across a valve opening, which extrapolates to the fraction
+        ``f`` of it (None: unknown): ``f dt``, or half the step where the extrapolation says nothing or puts the
+        opening at the step's end (it underestimates the opening as often as not, so the opening is bracketed
+        step by step); None (keep the step) if the opening lies within the first tenth of the step already, or
+        the landing would be shorter than ``dt_min``."""
+        f = 0.5 if f is None or f >= 0.9 else f
+        return f * dt if f >= 0.1 and f * dt >= self.dt_min else None
+
     def __post_init__(self):
         if not (0 < self.dt_min <= self.dt_active <= self.dt_passive):
             raise ConfigError(
