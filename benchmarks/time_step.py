@@ -38,9 +38,9 @@ METRICS = ("edv_ml", "esv_ml", "sv_ml", "ef", "sw_j", "p_peak_mmhg")
 HEARTPATCH = str(Path(sys.executable).with_name("heartpatch"))
 
 
-def case_file(resolution: str, factor: float | None, cycles: int, path: Path) -> Path:
+def case_file(resolution: str, factor: float | None, cycles: int, path: Path, openings: str = "step") -> Path:
     """The calibrated healthy case of ``resolution`` with its steps times ``factor`` (None: today's steps,
-    until periodic), written to ``path`` (the activation table by absolute path)."""
+    until periodic) and ``heartbeat.valve_openings``, written to ``path`` (the activation table by absolute path)."""
     source = default_calibration_dir(resolution) / "healthy.toml"
     data = read_toml(source)
     data["activation"]["table"] = str((source.parent / data["activation"]["table"]).resolve())
@@ -55,9 +55,10 @@ def case_file(resolution: str, factor: float | None, cycles: int, path: Path) ->
             min_cycles=cycles,
             accelerate=False,
             output_times=[0.2],
+            valve_openings=openings,
         )
     data["geometry"]["resolution"] = resolution
-    data["name"] = f"healthy_dt_x{factor}" if factor is not None else "healthy_start"
+    data["name"] = f"healthy_dt_x{factor}_{openings}" if factor is not None else "healthy_start"
     path.write_text(toml_dumps(data))
     return path
 
@@ -91,6 +92,12 @@ def main() -> None:
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--jobs", type=int, default=2, help="runs at a time (1 rank each)")
     ap.add_argument("--remark", action="append", default=[])
+    ap.add_argument(
+        "--valve-openings",
+        default="step",
+        help="heartbeat.valve_openings of the runs, one or both of step,land (both: side by side, recorded as "
+        "time_step_<resolution>_openings)",
+    )
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -103,11 +110,20 @@ def main() -> None:
                 raise SystemExit(f"the start run failed: see {start_dir}.log")
         start = start_dir / "checkpoint.npz"
     factors = [float(x) for x in args.factors.split(",")]
+    modes = [m for m in args.valve_openings.split(",") if m]
+    if not modes or set(modes) - {"step", "land"}:
+        ap.error(f"--valve-openings: step and/or land, got {args.valve_openings!r}")
+
+    def name(fct, mode):  # today's runs keep their directories
+        return f"dt_x{fct:g}" + ("" if mode == "step" else f"_{mode}")
+
     todo = []
-    for fct in factors:
-        out = args.out / f"dt_x{fct:g}"
-        if not (out / "metrics.json").is_file():
-            todo.append((fct, case_file(args.resolution, fct, args.cycles, args.out / f"dt_x{fct:g}.toml"), out))
+    for mode in modes:
+        for fct in factors:
+            out = args.out / name(fct, mode)
+            if not (out / "metrics.json").is_file():
+                case = case_file(args.resolution, fct, args.cycles, args.out / f"{name(fct, mode)}.toml", mode)
+                todo.append(((fct, mode), case, out))
     running: list = []
     while todo or running:
         while todo and len(running) < args.jobs:
@@ -118,10 +134,29 @@ def main() -> None:
             if item[1].poll() is not None:
                 running.remove(item)
                 if item[1].returncode != 0:
-                    raise SystemExit(f"the run with factor {item[0]} failed: see {args.out}/dt_x{item[0]:g}.log")
+                    raise SystemExit(f"the run {item[0]} failed: see {args.out}/{name(*item[0])}.log")
+    record = {mode: analyse(args.out, factors, mode, name) for mode in modes}
+    data = {
+        "benchmark": "time-step error of the heartbeat",
+        "resolution": args.resolution,
+        "machine": _common.machine(),
+        "commit": _common.commit(),
+        "remarks": args.remark,
+        "start": str(start),
+        "seconds": time.perf_counter() - t0,
+        **record[modes[0]],
+        "valve_openings": {mode: record[mode] for mode in modes},
+    }
+    stem = f"time_step_{args.resolution}" + ("" if modes == ["step"] else f"_{'_'.join(modes)}")
+    stem = f"time_step_{args.resolution}_openings" if len(modes) > 1 else stem
+    _common.write(stem, data, "\n".join(to_markdown(data, factors, mode, len(modes) > 1) for mode in modes))
+
+
+def analyse(out: Path, factors: list[float], mode: str, name) -> dict:
+    """The runs of one ``valve_openings`` mode and their analysis (order, extrapolated error) per metric."""
     runs = {}
     for fct in factors:
-        m = json.loads((args.out / f"dt_x{fct:g}" / "metrics.json").read_text())
+        m = json.loads((out / name(fct, mode) / "metrics.json").read_text())
         st = m["solver"]
         runs[fct] = {
             "dt_active_s": m["provenance"]["config"]["heartbeat"]["dt_active"],
@@ -129,6 +164,8 @@ def main() -> None:
             "seconds_per_beat": sum(m["seconds_per_cycle"]) / len(m["seconds_per_cycle"]),
             "newton_iterations_per_step": m["newton_iterations_per_step_last_cycle"],
             "factorizations": st["factorizations"],
+            "solves": st.get("solves"),
+            "valve_landings": m.get("valve_landings", 0),
             "metrics": {c: {k: m["metrics"][c][k] for k in METRICS} for c in ("LV", "RV")},
         }
     ref = runs[min(factors)]["metrics"]
@@ -143,35 +180,33 @@ def main() -> None:
                 "relative_difference_to_finest": {f: (v - ref[c][k]) / ref[c][k] for f, v in values.items()},
                 "relative_error_estimate": None if ex is None else {f: (v - ex) / ex for f, v in values.items()},
             }
-    data = {
-        "benchmark": "time-step error of the heartbeat",
-        "resolution": args.resolution,
-        "machine": _common.machine(),
-        "commit": _common.commit(),
-        "remarks": args.remark,
-        "start": str(start),
-        "seconds": time.perf_counter() - t0,
-        "runs": {f"{f:g}": r for f, r in runs.items()},
-        "analysis": analysis,
-    }
-    _common.write(f"time_step_{args.resolution}", data, to_markdown(data, factors))
+    return {"runs": {f"{f:g}": r for f, r in runs.items()}, "analysis": analysis}
 
 
-def to_markdown(data: dict, factors: list[float]) -> str:
-    lines = [
-        f"# Time-step error of the heartbeat ({data['resolution']} calibrated healthy heart, quasi-static)\n",
-        f"machine: {data['machine']}; commit {data['commit']}\n",
-        *(f"remark: {r}\n" for r in data["remarks"]),
-        f"Every run beats once from the same periodic state ({data['start']}); factor 1 = today's steps "
-        "(dt_active 5 ms, dt_passive 20 ms). Differences are the time-discretisation error alone.\n",
-        "| factor | dt_active ms | steps/beat | s per beat | Newton its/step | factorizations |",
-        "|---|---|---|---|---|---|",
+def to_markdown(data: dict, factors: list[float], mode: str = "step", several: bool = False) -> str:
+    data = {**data, **data["valve_openings"][mode]} if "valve_openings" in data else data
+    lines = (
+        [
+            f"# Time-step error of the heartbeat ({data['resolution']} calibrated healthy heart, quasi-static)\n",
+            f"machine: {data['machine']}; commit {data['commit']}\n",
+            *(f"remark: {r}\n" for r in data["remarks"]),
+            f"Every run beats once from the same periodic state ({data['start']}); factor 1 = today's steps "
+            "(dt_active 5 ms, dt_passive 20 ms). Differences are the time-discretisation error alone. "
+            "valve_openings 'land': a step across a valve opening is taken again to end at it.\n",
+        ]
+        if mode == next(iter(data.get("valve_openings", {mode: None})))
+        else []
+    )
+    lines += [
+        *([f"## valve_openings = {mode}\n"] if several else []),
+        "| factor | dt_active ms | steps/beat | landings | s per beat | Newton its/step | factorizations |",
+        "|---|---|---|---|---|---|---|",
     ]
     for f in factors:
         r = data["runs"][f"{f:g}"]
         lines.append(
-            f"| {f:g} | {1e3 * r['dt_active_s']:.3g} | {r['steps']} | {r['seconds_per_beat']:.1f} | "
-            f"{r['newton_iterations_per_step']:.2f} | {r['factorizations']} |"
+            f"| {f:g} | {1e3 * r['dt_active_s']:.3g} | {r['steps']} | {r.get('valve_landings', 0)} "
+            f"| {r['seconds_per_beat']:.1f} | {r['newton_iterations_per_step']:.2f} | {r['factorizations']} |"
         )
     head = " | ".join(f"x{f:g}" for f in factors)
     lines += [
@@ -186,7 +221,8 @@ def to_markdown(data: dict, factors: list[float]) -> str:
         errs = " | ".join("-" if est is None else f"{est[f]:+.1e}" for f in factors)
         order = "-" if a["order"] is None else f"{a['order']:.2f}"
         lines.append(f"| {name} | {vals} | {order} | {errs} |")
-    lines.append(f"\nwall time {data['seconds']:.0f} s")
+    if not several or mode == list(data["valve_openings"])[-1]:
+        lines.append(f"\nwall time {data['seconds']:.0f} s")
     return "\n".join(lines) + "\n"
 
 
