@@ -162,3 +162,70 @@ def test_level_estimates_give_mesh_uncertainty_tables_the_report_reads(tmp_path)
         assert read_mesh_uncertainty(tmp_path / f"mesh_uncertainty_{lv}.json").get_pair(
             "healthy", "fibrotic", "sv_ml"
         ) == (pytest.approx(0.0, abs=1e-9))
+
+
+def _benchmark():
+    """benchmarks/convergence.py as a module (its record-seeding rules are what is tested here)."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parent.parent / "benchmarks" / "convergence.py"
+    spec = importlib.util.spec_from_file_location("benchmark_convergence", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_a_convergence_record_seeds_only_the_same_variants_of_the_same_study(tmp_path):
+    """``benchmarks/convergence.py --record``: a stored record gives its finished variants only for the same mode
+    and calibration; a variant whose hash is another (another case or start) is run again, so is one that a
+    variant run here starts from (``start_from``)."""
+    import json
+    import tomllib
+
+    from heartpatch.study import parse_study
+
+    mod = _benchmark()
+    study = parse_study(
+        tomllib.loads(
+            """
+[study]
+healthy = "healthy"
+[base.geometry]
+resolution = "coarse"
+[variants.healthy]
+[variants.fibrotic]
+infarct = { kappa = 10.7 }
+[variants.basic]
+extends = "fibrotic"
+start_from = "healthy"
+patch = { kind = "transmural", activation = 0.1 }
+"""
+        ),
+        source="t.toml",
+    )
+    calibration = tmp_path / "healthy.toml"
+    calibration.write_text("name = 'healthy'\n")
+    values = {n: {"hash": study.variants[n].hash, "metrics": {}, "state_x": [1.0, 2.0]} for n in study.variants}
+    values["basic"]["hash"] = "another"
+    record = {
+        "mode": "quasistatic",
+        "commit": "abc1234",
+        "calibration_digest": mod.file_digest(calibration),
+        "values": {"coarse": values},
+    }
+    path = tmp_path / "convergence.json"
+    path.write_text(json.dumps(record))
+    seed = mod.read_seed(path, "quasistatic", calibration)
+    assert seed["values"]["coarse"]["healthy"]["commit"] == "abc1234"  # each value says where it comes from
+    assert mod.read_seed(path, "dynamic", calibration) == {}
+    other = tmp_path / "other.toml"
+    other.write_text("name = 'another healthy heart'\n")
+    assert mod.read_seed(path, "quasistatic", other) == {}
+    assert mod.read_seed(tmp_path / "missing.json", "quasistatic", calibration) == {}
+    out = tmp_path / "coarse"
+    # fibrotic is taken (its own hash); basic is another variant, run here, and it starts from healthy: run too
+    assert set(mod.seeded_variants(seed, "coarse", study, out)) == {"fibrotic"}
+    only = study.select(["healthy", "fibrotic"])  # nothing here starts from healthy
+    assert set(mod.seeded_variants(seed, "coarse", only, out)) == {"healthy", "fibrotic"}
+    assert mod.seeded_variants(seed, "default", study, out) == {}  # the record has no such level
