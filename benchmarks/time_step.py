@@ -38,9 +38,9 @@ METRICS = ("edv_ml", "esv_ml", "sv_ml", "ef", "sw_j", "p_peak_mmhg")
 HEARTPATCH = str(Path(sys.executable).with_name("heartpatch"))
 
 
-def case_file(resolution: str, factor: float | None, cycles: int, path: Path, openings: str = "step") -> Path:
+def case_file(resolution: str, factor: float | None, cycles: int, path: Path, events: str = "step") -> Path:
     """The calibrated healthy case of ``resolution`` with its steps times ``factor`` (None: today's steps,
-    until periodic) and ``heartbeat.valve_openings``, written to ``path`` (the activation table by absolute path)."""
+    until periodic) and ``heartbeat.valve_events``, written to ``path`` (the activation table by absolute path)."""
     source = default_calibration_dir(resolution) / "healthy.toml"
     data = read_toml(source)
     data["activation"]["table"] = str((source.parent / data["activation"]["table"]).resolve())
@@ -55,10 +55,10 @@ def case_file(resolution: str, factor: float | None, cycles: int, path: Path, op
             min_cycles=cycles,
             accelerate=False,
             output_times=[0.2],
-            valve_openings=openings,
+            valve_events=events,
         )
     data["geometry"]["resolution"] = resolution
-    data["name"] = f"healthy_dt_x{factor}_{openings}" if factor is not None else "healthy_start"
+    data["name"] = f"healthy_dt_x{factor}_{events}" if factor is not None else "healthy_start"
     path.write_text(toml_dumps(data))
     return path
 
@@ -93,10 +93,10 @@ def main() -> None:
     ap.add_argument("--jobs", type=int, default=2, help="runs at a time (1 rank each)")
     ap.add_argument("--remark", action="append", default=[])
     ap.add_argument(
-        "--valve-openings",
+        "--valve-events",
         default="step",
-        help="heartbeat.valve_openings of the runs, one or both of step,land (both: side by side, recorded as "
-        "time_step_<resolution>_openings)",
+        help="heartbeat.valve_events of the runs, one or both of step,land (both: side by side, recorded as "
+        "time_step_<resolution>_events)",
     )
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
@@ -110,9 +110,9 @@ def main() -> None:
                 raise SystemExit(f"the start run failed: see {start_dir}.log")
         start = start_dir / "checkpoint.npz"
     factors = [float(x) for x in args.factors.split(",")]
-    modes = [m for m in args.valve_openings.split(",") if m]
+    modes = [m for m in args.valve_events.split(",") if m]
     if not modes or set(modes) - {"step", "land"}:
-        ap.error(f"--valve-openings: step and/or land, got {args.valve_openings!r}")
+        ap.error(f"--valve-events: step and/or land, got {args.valve_events!r}")
 
     def name(fct, mode):  # today's runs keep their directories
         return f"dt_x{fct:g}" + ("" if mode == "step" else f"_{mode}")
@@ -145,15 +145,15 @@ def main() -> None:
         "start": str(start),
         "seconds": time.perf_counter() - t0,
         **record[modes[0]],
-        "valve_openings": {mode: record[mode] for mode in modes},
+        "valve_events": {mode: record[mode] for mode in modes},
     }
     stem = f"time_step_{args.resolution}" + ("" if modes == ["step"] else f"_{'_'.join(modes)}")
-    stem = f"time_step_{args.resolution}_openings" if len(modes) > 1 else stem
+    stem = f"time_step_{args.resolution}_events" if len(modes) > 1 else stem
     _common.write(stem, data, "\n".join(to_markdown(data, factors, mode, len(modes) > 1) for mode in modes))
 
 
 def analyse(out: Path, factors: list[float], mode: str, name) -> dict:
-    """The runs of one ``valve_openings`` mode and their analysis (order, extrapolated error) per metric."""
+    """The runs of one ``valve_events`` mode and their analysis (order, extrapolated error) per metric."""
     runs = {}
     for fct in factors:
         m = json.loads((out / name(fct, mode) / "metrics.json").read_text())
@@ -184,7 +184,7 @@ def analyse(out: Path, factors: list[float], mode: str, name) -> dict:
 
 
 def to_markdown(data: dict, factors: list[float], mode: str = "step", several: bool = False) -> str:
-    data = {**data, **data["valve_openings"][mode]} if "valve_openings" in data else data
+    data = {**data, **data["valve_events"][mode]} if "valve_events" in data else data
     lines = (
         [
             f"# Time-step error of the heartbeat ({data['resolution']} calibrated healthy heart, quasi-static)\n",
@@ -192,13 +192,14 @@ def to_markdown(data: dict, factors: list[float], mode: str = "step", several: b
             *(f"remark: {r}\n" for r in data["remarks"]),
             f"Every run beats once from the same periodic state ({data['start']}); factor 1 = today's steps "
             "(dt_active 5 ms, dt_passive 20 ms). Differences are the time-discretisation error alone. "
-            "valve_openings 'land': a step across a valve opening is taken again to end at it.\n",
+            "valve_events 'land': a step across a valve opening or closure is taken again, shorter, until it is at most "
+            "dt_active / 8.\n",
         ]
-        if mode == next(iter(data.get("valve_openings", {mode: None})))
+        if mode == next(iter(data.get("valve_events", {mode: None})))
         else []
     )
     lines += [
-        *([f"## valve_openings = {mode}\n"] if several else []),
+        *([f"## valve_events = {mode}\n"] if several else []),
         "| factor | dt_active ms | steps/beat | landings | s per beat | Newton its/step | factorizations |",
         "|---|---|---|---|---|---|---|",
     ]
@@ -221,7 +222,7 @@ def to_markdown(data: dict, factors: list[float], mode: str = "step", several: b
         errs = " | ".join("-" if est is None else f"{est[f]:+.1e}" for f in factors)
         order = "-" if a["order"] is None else f"{a['order']:.2f}"
         lines.append(f"| {name} | {vals} | {order} | {errs} |")
-    if not several or mode == list(data["valve_openings"])[-1]:
+    if not several or mode == list(data["valve_events"])[-1]:
         lines.append(f"\nwall time {data['seconds']:.0f} s")
     return "\n".join(lines) + "\n"
 

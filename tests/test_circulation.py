@@ -397,12 +397,12 @@ def test_cli_circulation(tmp_path):
     assert bad.exit_code != 0
 
 
-def test_a_valve_opening_is_located_inside_the_step_that_crosses_it(periodic_run):
-    """``opening_fraction``: in a step across a valve opening (closed at t_n, open at t_n+1), the opening time
-    extrapolated from the closed-side pressure drop lies where a 100x finer integration puts it (within a tenth of
-    the step; 1 ms steps: within 0.04); a step without an opening gives None. The step policy (``TimeStepping.landing``) takes that
-    fraction, halves where the extrapolation says nothing or puts the opening at the end, keeps a step whose
-    opening lies in its first tenth."""
+def test_a_valve_event_is_found_and_an_opening_located_inside_the_step_that_crosses_it(periodic_run):
+    """``valve_event``: a step across a valve opening (closed at t_n, open at t_n+1) is an event, and the opening
+    time extrapolated from the closed-side pressure drop lies where a 100x finer integration puts it (1 ms steps:
+    within 0.04 of the step); a closure is an event without a location; a step without either is none. The step
+    policy (``TimeStepping.landing``) takes the located fraction (at least ``event_dt``), halves where it is unknown
+    or at the step's end, and keeps a step once it is at most ``event_dt`` long."""
     from heartpatch.circulation import Q_AV, Q_MV, Q_PV, Q_TV
     from heartpatch.timestepping import TimeStepping
 
@@ -411,19 +411,19 @@ def test_a_valve_opening_is_located_inside_the_step_that_crosses_it(periodic_run
     dt = t[1] - t[0]
     for q in (Q_MV, Q_AV, Q_TV, Q_PV):
         k = int(np.flatnonzero((X[1:-1, q] <= 0.0) & (X[2:, q] > 0.0))[-1]) + 1  # step k -> k+1 opens valve q
-        f = model.opening_fraction(X[k - 1], X[k], X[k + 1], dt, dt)
-        # the finer run of the same step: where q turns positive
-        sub = [X[k]]
-        s = X[k]
+        event, f = model.valve_event(X[k - 1], X[k], X[k + 1], dt, dt)
+        sub, s = [X[k]], X[k]  # the same step, 100x finer: where q turns positive
         for j in range(100):
             s, _ = model.step(s, t[k] + j * dt / 100, dt / 100)
             sub.append(s)
-        sub = np.asarray(sub)
-        true = np.flatnonzero(sub[:, q] > 0.0)[0] / 100
-        assert 0.0 <= f <= 1.0 and abs(f - true) < 0.1, (q, f, true)
-        assert model.opening_fraction(X[k - 2], X[k - 1], X[k], dt, dt) is None  # the step before: closed throughout
-    steps = TimeStepping(dt_active=0.01, dt_passive=0.02, dt_min=1e-3)
+        true = np.flatnonzero(np.asarray(sub)[:, q] > 0.0)[0] / 100
+        assert event and 0.0 <= f <= 1.0 and abs(f - true) < 0.1, (q, f, true)
+        assert model.valve_event(X[k - 2], X[k - 1], X[k], dt, dt) == (False, None)  # closed throughout
+        c = int(np.flatnonzero((X[1:-1, q] > 0.0) & (X[2:, q] <= 0.0))[-1]) + 1  # step c -> c+1 closes it
+        assert model.valve_event(X[c - 1], X[c], X[c + 1], dt, dt) == (True, None)
+    steps = TimeStepping(dt_active=0.01, dt_passive=0.02, dt_min=1e-4)
+    assert steps.event_dt == pytest.approx(0.00125)
     assert steps.landing(0.4, 0.01) == pytest.approx(0.004)
     assert steps.landing(None, 0.01) == steps.landing(0.95, 0.01) == pytest.approx(0.005)
-    assert steps.landing(0.05, 0.01) is None  # the opening is at the step's start already
-    assert steps.landing(0.15, 0.004) is None  # shorter than dt_min
+    assert steps.landing(0.05, 0.01) == pytest.approx(0.00125)  # the opening held in event_dt
+    assert steps.landing(None, 0.00125) is None  # short enough

@@ -448,24 +448,29 @@ class SysPulModel:
     def coupled(self) -> bool:
         return self.ventricles == "coupled"
 
-    def opening_fraction(self, x_prev, x_n, x_np1, dt_prev: float, dt: float) -> float | None:
-        """Where in the step t_n -> t_n + dt the first valve that opened in it opened, as a fraction of dt.
+    def valve_event(self, x_prev, x_n, x_np1, dt_prev: float, dt: float) -> tuple[bool, float | None]:
+        """Whether a valve opened or closed in the step t_n -> t_n + dt, and, for an opening, where, as a fraction
+        of dt.
 
         A valve is open while its flow is positive (either valve law). An opening makes the valve flow jump (the
-        ventricle joins its outflow or inflow compartment), so a step across one integrates a jump and the time
-        integration drops to first order. The opening time is found by extrapolating the valve's closed-side
-        pressure drop ``dp = q R_max`` linearly from ``t_{n-1}``, ``t_n`` (states ``x_prev``, ``x_n``, ``dt_prev``
-        apart) to zero, at most 1. None if no valve opened in the step; 0 if one did but its drop was not rising.
+        ventricle joins its outflow or inflow compartment), a closure at the onset of contraction stops an inflow
+        within a fraction of a step; a step across either integrates a kink to first order only. The opening time
+        is found by extrapolating the valve's closed-side pressure drop ``dp = q R_max`` linearly from ``t_{n-1}``,
+        ``t_n`` (states ``x_prev``, ``x_n``, ``dt_prev`` apart) to zero, at most 1; None where it says nothing
+        (the drop not rising) and for a closure (its open side, ``dp = q R_min``, is flat).
         """
-        R = self.params.R_valve_max
-        found = []
+        R, found, event = self.params.R_valve_max, [], False
         for i in (Q_MV, Q_AV, Q_TV, Q_PV):
-            if not (x_n[i] <= 0.0 < x_np1[i]):
+            if (x_n[i] > 0.0) != (x_np1[i] > 0.0):
+                event = True
+            if not (x_n[i] <= 0.0 < x_np1[i]) or x_prev is None:
                 continue
             dp_prev, dp_n = R * x_prev[i], R * x_n[i]
             rate = (dp_n - dp_prev) / dt_prev
-            found.append(min(-dp_n / rate / dt, 1.0) if rate > 0.0 else 0.0)
-        return min(found) if found else None
+            if rate > 0.0:
+                found.append(min(-dp_n / rate / dt, 1.0))
+        closure = any((x_n[i] > 0.0) and not (x_np1[i] > 0.0) for i in (Q_MV, Q_AV, Q_TV, Q_PV))
+        return event, (min(found) if found and not closure else None)
 
     # ---------------------------------------------------------------- chambers
     def elastances(self, t):

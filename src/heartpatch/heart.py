@@ -455,7 +455,7 @@ def coupled_heartbeat(case: CaseConfig, heart: HeartModel) -> CoupledHeartbeat:
     """The coupled 3D-0D cycles of ``heart`` with the case's circulation, activation and time steps (SPEC 7)."""
     circ = build_circulation(case)
     h = case.heartbeat
-    stepping = TimeStepping(h.dt_active, h.dt_passive, h.dt_min, land_openings=h.valve_openings == "land")
+    stepping = TimeStepping(h.dt_active, h.dt_passive, h.dt_min, land_events=h.valve_events == "land")
     hb = CoupledHeartbeat(
         heart.mechanics, heart.solver, heart.alpha, build_activation(case, circ.params), circ, stepping
     )

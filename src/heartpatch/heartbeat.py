@@ -27,7 +27,7 @@ from heartpatch.activation import ActivationTable
 from heartpatch.circulation import IDX, P_VEN_SYS, V_V_L, V_V_R, SysPulModel, integrate
 from heartpatch.errors import ConfigError, SolverError
 from heartpatch.surrogate import fit_elastance, fitted_surrogate, plausible_fixed_point, predicted_distance
-from heartpatch.timestepping import TimeStepping, ValveOpening
+from heartpatch.timestepping import TimeStepping, ValveEvent
 
 __all__ = ["CoupledHeartbeat", "HeartbeatResult", "TimeStepping"]
 
@@ -46,7 +46,7 @@ class HeartbeatResult:
     periodicity_errors: list[float] = field(default_factory=list)
     cycle_seconds: list[float] = field(default_factory=list)
     step_cuts: int = 0
-    landings: int = 0  # steps taken again to end at a valve opening (TimeStepping.land_openings)
+    landings: int = 0  # steps taken again, shorter, around a valve event (TimeStepping.land_events)
     prefit: dict | None = None
     acceleration: dict | None = None
 
@@ -108,7 +108,7 @@ class CoupledHeartbeat:
         self.at_rest = True  # False once a checkpoint was loaded
         self._previous = None  # (u, p, dt) of the step before the current state, for the predictor
         self._before_previous = None  # (u, p, dt) of the step before that (quadratic predictor)
-        self._x_previous = ()  # (0D state at the start of the last step,): where a valve opening is extrapolated from
+        self._x_previous = None  # 0D state at the start of the last step: where a valve opening is extrapolated from
         #: "quadratic" (default) or "linear" (the earlier default) extrapolation in time of u and the pressures
         #: from the last converged steps; the converged states agree to the solver tolerance (calibrated coarse
         #: heart, 3 beats: metrics within 5e-10), the quadratic one needs 17 % fewer Newton iterations
@@ -164,9 +164,9 @@ class CoupledHeartbeat:
         if fresh:  # a failed step's tangent is no start; a converged one's serves the step taken again
             self.solver.invalidate_jacobian()
 
-    def step(self, dt: float, landing: float | None = None) -> int:
+    def step(self, dt: float) -> int:
         """One monolithic 3D-0D step of size ``dt`` from the current state; returns Newton iterations. With
-        ``stepping.land_openings``, a step (not itself a ``landing``) across a valve opening raises ``ValveOpening``."""
+        ``stepping.land_events``, a step longer than ``event_dt`` across a valve event raises ``ValveEvent``."""
         t_new = self.t + dt
         for c in ("LV", "RV"):
             self.alpha[c].value = self.activation(t_new, c)
@@ -189,10 +189,11 @@ class CoupledHeartbeat:
         its = self.solver.solve(["LV", "RV"], target)
         p = self.mech.pressures()
         final = self.circ.coupled_step(x_n, t_n, dt, (p["LV"], p["RV"]), theta=theta, guess=last.get("x"))
-        if self.stepping.land_openings and landing is None and self._previous is not None and self._x_previous:
-            f = self.circ.opening_fraction(self._x_previous[0], x_n, final.state_np1, self._previous[2], dt)
-            if f is not None and (shorter := self.stepping.landing(f if f > 0 else None, dt)) is not None:
-                raise ValveOpening(shorter)  # taken again, to end at the valve opening (run_cycle)
+        if self.stepping.land_events:
+            prev = (self._x_previous, self._previous[2]) if self._previous is not None else (None, dt)
+            event, f = self.circ.valve_event(prev[0], x_n, final.state_np1, prev[1], dt)
+            if event and (shorter := self.stepping.landing(f, dt)) is not None:
+                raise ValveEvent(shorter, t_n + dt)  # taken again, shorter (run_cycle)
         if self.mech.min_jacobian() <= 0:
             raise SolverError("an element inverted (det F <= 0)")
         V = self.mech.cavity_volumes()
@@ -203,7 +204,7 @@ class CoupledHeartbeat:
         self.first_step = False
         self._before_previous = self._previous
         self._previous = (u_n, p_n, dt)
-        self._x_previous = (x_n,)
+        self._x_previous = x_n
         if self.mech.dynamics is not None:
             self.mech.dynamics.advance(self.mech.pressures())
         if self.mech.boundary is not None:
@@ -348,16 +349,16 @@ class CoupledHeartbeat:
         t_start = time.perf_counter()
         t_end = (round(self.t / self.T) + 1) * self.T
         s = self.stepping
-        scale, landing = 1.0, None
+        scale, landing, t_by = 1.0, None, None  # a valve event lies before t_by (bisection bracket)
         while self.t < t_end - 1e-10:
-            dt = landing or min(self.nominal_dt(self.t) * scale, t_end - self.t)
+            dt = landing or min(self.nominal_dt(self.t) * scale, t_end - self.t, (t_by or t_end) - self.t)
             saved, history = self._save(), (self._previous, self._before_previous, self.first_step)
             try:
-                its = self.step(dt, landing)
-            except ValveOpening as event:  # the state before the step, its predictor history and its tangent
+                its = self.step(dt)
+            except ValveEvent as event:  # the state before the step, its predictor history and its tangent
                 self._restore(saved, fresh=False)
                 self._previous, self._before_previous, self.first_step = history
-                landing, r.landings = event.dt, r.landings + 1
+                landing, t_by, r.landings = event.dt, event.t_by, r.landings + 1
                 continue
             except SolverError as exc:
                 self._restore(saved)
@@ -370,6 +371,7 @@ class CoupledHeartbeat:
                 scale *= 0.5
                 continue
             scale, landing = min(1.0, scale * 2.0), None
+            t_by = None if t_by is None or self.t >= t_by - 1e-12 else t_by
             p, V = self.mech.pressures(), self.mech.cavity_volumes()
             r.record(self.t, p, V, {c: float(self.alpha[c].value) for c in ("LV", "RV")}, self.x, its)
             if progress is not None:

@@ -300,8 +300,8 @@ class HeartbeatConfig(Section):
     dt_active: float = Field(5e-3, gt=0, le=0.1, description="s, during contraction/relaxation")
     dt_passive: float = Field(2e-2, gt=0, le=0.2, description="s, during diastolic filling")
     dt_min: float = Field(2.5e-4, gt=0, description="s, smallest step of the automatic cut-back")
-    valve_openings: Literal["step", "land"] = Field(
-        "step", description="'land': a step across a valve opening is taken again to end at it (timestepping)"
+    valve_events: Literal["step", "land"] = Field(
+        "step", description="'land': steps across valve events are shortened to dt_active / 8 (timestepping)"
     )
     lead_in: Literal["quasistatic", "none"] = Field(
         "quasistatic",

@@ -42,8 +42,8 @@ HASH_NEUTRAL: dict[tuple[str, ...], object] = {
     ("heartbeat", "surrogate"): "syspul",
     # a dynamic run from rest without a quasi-static lead-in (issue 14 item 5; quasi-static runs: HASH_AS_QUASISTATIC)
     ("heartbeat", "lead_in"): "none",
-    # the phase steps as they are, no landing on valve openings (issue 13)
-    ("heartbeat", "valve_openings"): "step",
+    # the phase steps as they are, no bracketing of valve events (issue 13)
+    ("heartbeat", "valve_events"): "step",
     # the first beat from another run's 0D state (issue 15: a finer mesh from a coarser one's periodic state)
     ("heartbeat", "start_state"): None,
     # how the heart is held: the paper's clamped base and no springs (issue 16)
