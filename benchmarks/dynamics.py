@@ -9,9 +9,9 @@ for ``--dynamic-cycles`` cycles or until periodic. Both are variants of one stud
 
 For every metric (LV and RV EDV, ESV, SV, EF, SW, peak pressure) and every LV fractional recovery it records the
 quasi-static value, the dynamic value, their difference, and the numerical uncertainty of that difference (the
-two uncertainties of :mod:`heartpatch.report.uncertainty` added, as everywhere in the report: deterministic errors
-of unknown sign): a difference is *resolved* when it
-exceeds that uncertainty. Written to ``benchmarks/results/dynamics_<resolution>.{json,md}``; each mode's study
+two periodicity uncertainties of :mod:`heartpatch.report.uncertainty` added, as everywhere in the report:
+deterministic errors of unknown sign; no mesh part, since both modes share the mesh): a difference is *resolved*
+when it exceeds that uncertainty. Written to ``benchmarks/results/dynamics_<resolution>.{json,md}``; each mode's study
 directory stays under ``--out`` and a re-run resumes it (the study cache).
 
     python benchmarks/dynamics.py --resolution coarse --out results/dynamics_coarse
@@ -23,6 +23,7 @@ The dynamic FRs are those of the dynamic variants against the dynamic healthy an
 from __future__ import annotations
 
 import argparse
+import os
 import re
 import sys
 import time
@@ -35,7 +36,7 @@ import _common  # noqa: E402
 from heartpatch.metrics import add_uncertainties, fractional_recovery, fractional_recovery_uncertainty  # noqa: E402
 from heartpatch.report.findings import METRICS  # noqa: E402
 from heartpatch.report.record import study_record  # noqa: E402
-from heartpatch.report.uncertainty import CHAMBERS  # noqa: E402
+from heartpatch.report.uncertainty import CHAMBERS, MESH_UNCERTAINTY_DIR_ENV  # noqa: E402
 from heartpatch.study import parse_study, run_study  # noqa: E402
 
 PAPER = Path(__file__).resolve().parent.parent / "src" / "heartpatch" / "data" / "studies" / "paper.toml"
@@ -151,7 +152,7 @@ def to_markdown(data: dict) -> str:
         *(f"remark: {r}\n" for r in data["remarks"]),
         "Quasi-static variants run to their periodic state, each dynamic twin from it; `difference` is dynamic minus "
         "quasi-static, `u` the sum of the two numerical uncertainties "
-        f"({data['uncertainty_method']}); resolved = |difference| > u.\n",
+        f"({data['uncertainty_method']}; no mesh part: both modes share the mesh); resolved = |difference| > u.\n",
         *([] if data["seconds"] is None else [f"wall time of the last invocation: {data['seconds']:.0f} s\n"]),
     ]
     for name, row in data["variants"].items():
@@ -209,6 +210,9 @@ def main() -> None:
         "listed with their state and the cycles they ran), without running anything",
     )
     args = ap.parse_args()
+    # both modes run on one mesh: a stored mesh table (the convergence study's) would add the same mesh part to both
+    # sides of every difference, where it cancels; only the periodicity parts enter
+    os.environ[MESH_UNCERTAINTY_DIR_ENV] = "none"
     commit = _common.commit()
     seconds = None
     study = both_modes_study(args.resolution, args.variants, args.dynamic_cycles, args.rho_inf)
