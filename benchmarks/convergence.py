@@ -41,7 +41,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _common  # noqa: E402
 
-from heartpatch.checkpoint import write_start_state  # noqa: E402
+from heartpatch.checkpoint import load_checkpoint, write_start_state  # noqa: E402
 from heartpatch.config.hashing import read_start_state  # noqa: E402
 from heartpatch.convergence import (  # noqa: E402
     CHAMBERS,
@@ -53,6 +53,7 @@ from heartpatch.convergence import (  # noqa: E402
 from heartpatch.geometry.model import MESH_SIZE_FACTOR  # noqa: E402
 from heartpatch.report.record import findings_from_record, study_record  # noqa: E402
 from heartpatch.report.uncertainty import MESH_UNCERTAINTY_DIR_ENV, stored_mesh_uncertainty_path  # noqa: E402
+from heartpatch.rundir import RunDirectory  # noqa: E402
 from heartpatch.study import parse_study, run_study, study_path, variant_run  # noqa: E402
 from heartpatch.study.store import finished_record, plan_study  # noqa: E402
 
@@ -112,7 +113,14 @@ def level_study(data: dict, path: Path, level: str, variants, starts: dict[str, 
 
 
 def warm_starts(
-    data: dict, path: Path, root: Path, levels: list[str], level: str, variants, seeded: dict | None = None
+    data: dict,
+    path: Path,
+    root: Path,
+    levels: list[str],
+    level: str,
+    variants,
+    seeded: dict | None = None,
+    partials: dict | None = None,
 ) -> dict[str, tuple[Path, str]]:
     """Which variants of ``level`` start from the periodic state of the same variant on the nearest coarser level
     of ``levels`` (its 0D state; the heart inflated to its volumes), as ``name -> (start file, coarser level)``:
@@ -120,6 +128,8 @@ def warm_starts(
     began, so a resumed study stays one study). A coarser level's variant finished here gives its checkpoint; one
     taken from a record (``seeded``: level -> variant -> values with ``state_x``) its stored 0D state, written to
     ``root/starts/<coarser>/<variant>.json`` (it hashes as the checkpoint it came from, so the variant is the same).
+    A variant that a record holds unfinished on this level (``partials``: level -> variant -> ``state_x`` and
+    ``cycles`` of its last finished beat, :func:`unfinished_states`) starts from there instead.
 
     Near the periodic state from the first beat, a variant needs fewer beats: the default heart's variants took 4-6
     from their own starts (PV prefit, or the healthy heart's state)."""
@@ -131,6 +141,13 @@ def warm_starts(
     for name in variants:
         if own.get(name) in ("cached", "resume"):
             continue
+        partial = (partials or {}).get(level, {}).get(name)
+        if partial is not None:  # its own run, unfinished on another machine: from its last finished beat
+            starts[name] = (
+                write_start_state(root / "starts" / f"{level}_partial" / f"{name}.json", partial["state_x"]),
+                f"{level} after {partial['cycles']} beats",
+            )
+            continue
         for coarser in reversed(before):
             ckpt = variant_run(root / coarser, name).checkpoint
             if finished_record(root / coarser, name) is not None and ckpt.is_file():
@@ -141,6 +158,26 @@ def warm_starts(
                 starts[name] = (write_start_state(root / "starts" / coarser / f"{name}.json", x), coarser)
                 break
     return starts
+
+
+def unfinished_states(out: Path, names) -> dict:
+    """variant -> {"cycles", "periodicity_errors", "state_x"} of each variant of the level in ``out`` that is not
+    finished but has a checkpoint of a finished beat: kept in the record, so that a run of this benchmark on another
+    machine (``--record``) starts it from there instead of from the beginning."""
+    found = {}
+    for name in names:
+        if finished_record(out, name) is not None:
+            continue
+        for work in sorted((out / "variants").glob(f"{name}.tmp-*")):
+            run = RunDirectory(work)
+            if run.has_checkpoint() and (cycles := run.cycles_done()):
+                state = load_checkpoint(run.checkpoint, {})
+                found[name] = {
+                    "cycles": cycles,
+                    "periodicity_errors": [float(e) for e in state.get("periodicity_errors", [])],
+                    "state_x": [float(v) for v in state["x"]],
+                }
+    return found
 
 
 def read_seed(record_path: Path, mode: str, calibration: Path) -> dict:
@@ -162,7 +199,12 @@ def read_seed(record_path: Path, mode: str, calibration: Path) -> dict:
     for vs in values.values():
         for v in vs.values():
             v.setdefault("commit", rec.get("commit"))
-    return {"values": values, "findings": rec.get("findings") or {}, "warm": rec.get("warm_starts") or {}}
+    return {
+        "values": values,
+        "findings": rec.get("findings") or {},
+        "warm": rec.get("warm_starts") or {},
+        "unfinished": rec.get("unfinished") or {},
+    }
 
 
 def file_digest(path: Path) -> str:
@@ -327,7 +369,11 @@ def main() -> None:
     values, findings, warm, seeded = {}, {}, {}, {}
     for level in levels:
         out = root / level
-        starts = {} if args.no_warm_start else warm_starts(data, path, root, levels, level, variants, seeded)
+        starts = (
+            {}
+            if args.no_warm_start
+            else warm_starts(data, path, root, levels, level, variants, seeded, seed.get("unfinished"))
+        )
         paths = {n: p for n, (p, _) in starts.items()}
         seeded[level] = seeded_variants(seed, level, level_study(data, path, level, variants, paths), out)
         to_run = [n for n in variants if n not in seeded[level]]
@@ -397,6 +443,8 @@ def main() -> None:
         "calibration_digest": file_digest(args.calibration),
         # level -> the variants taken from an earlier record (--record; each value says its commit)
         "from_record": {lv: sorted(v) for lv, v in seeded.items() if v and lv in values},
+        # level -> the variants not finished here, from the checkpoint of their last finished beat (--record resumes)
+        "unfinished": {lv: u for lv in levels if (u := unfinished_states(root / lv, missing.get(lv, [])))},
         "levels": levels,
         "values": values,
         "estimates": {
@@ -425,6 +473,14 @@ def main() -> None:
             f"- {lv} is incomplete ({len(variants) - len(m)} of {len(variants)} variants; not yet: {', '.join(m)}): "
             "an FR estimate needs every level of the family, so no mesh can be picked (inf) until these finish"
             for lv, m in missing.items()
+        ),
+        *(
+            f"- {lv}: unfinished here, kept to resume elsewhere (--record): "
+            + ", ".join(
+                f"{n} after {u['cycles']} beats (errors {', '.join(f'{e:.2g}' for e in u['periodicity_errors'])})"
+                for n, u in us.items()
+            )
+            for lv, us in record["unfinished"].items()
         ),
         *(
             f"- {lv}: taken from an earlier record (--record): "

@@ -229,3 +229,38 @@ patch = { kind = "transmural", activation = 0.1 }
     only = study.select(["healthy", "fibrotic"])  # nothing here starts from healthy
     assert set(mod.seeded_variants(seed, "coarse", only, out)) == {"healthy", "fibrotic"}
     assert mod.seeded_variants(seed, "default", study, out) == {}  # the record has no such level
+
+
+def test_an_unfinished_run_is_kept_in_the_record_and_resumed_from_its_last_beat(tmp_path):
+    """A variant unfinished when the convergence study stopped leaves the 0D state of its last finished beat in the
+    record (``unfinished_states``); a run of the benchmark from that record (on another machine) starts it there
+    (``warm_starts``), not from the beginning or from a coarser mesh."""
+    import json
+
+    import numpy as np
+
+    from heartpatch.calibration import default_calibration_dir
+    from heartpatch.config.hashing import read_start_state
+
+    mod = _benchmark()
+    x = np.linspace(1.0, 2.0, 18)
+    work = tmp_path / "fine" / "variants" / "basic.tmp-0123456789abcdef"
+    work.mkdir(parents=True)
+    raw = np.frombuffer(json.dumps({"cycles_done": 2}).encode(), dtype=np.uint8)
+    np.savez(
+        work / "checkpoint.npz",
+        u__X=np.zeros((1, 3)),
+        u__values=np.zeros((1, 3)),
+        state__x=x,
+        state__periodicity_errors=np.array([0.04, 0.002]),
+        state__json=raw,
+    )
+    found = mod.unfinished_states(tmp_path / "fine", ["basic", "surface"])
+    assert list(found) == ["basic"] and found["basic"]["cycles"] == 2
+    assert found["basic"]["periodicity_errors"] == [0.04, 0.002] and found["basic"]["state_x"] == x.tolist()
+    data, path = mod.study_of(["coarse", "fine"], default_calibration_dir("coarse") / "healthy.toml")
+    root = tmp_path / "elsewhere"
+    starts = mod.warm_starts(data, path, root, ["coarse", "fine"], "fine", ["basic"], {}, {"fine": found})
+    start, source = starts["basic"]
+    assert source == "fine after 2 beats" and np.array_equal(read_start_state(start), x)
+    assert mod.warm_starts(data, path, root, ["coarse", "fine"], "fine", ["basic"], {}, {}) == {}  # nothing to go on
