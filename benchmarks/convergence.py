@@ -51,6 +51,8 @@ from heartpatch.convergence import (  # noqa: E402
     pick_resolution,
 )
 from heartpatch.geometry.model import MESH_SIZE_FACTOR  # noqa: E402
+from heartpatch.metrics import fractional_recovery_uncertainty  # noqa: E402
+from heartpatch.report.findings import fractional_recoveries  # noqa: E402
 from heartpatch.report.record import findings_from_record, study_record  # noqa: E402
 from heartpatch.report.uncertainty import MESH_UNCERTAINTY_DIR_ENV, stored_mesh_uncertainty_path  # noqa: E402
 from heartpatch.rundir import RunDirectory  # noqa: E402
@@ -274,6 +276,24 @@ def level_values(out: Path, variants, study) -> dict:
     return values
 
 
+def merged_fr(study, values: dict) -> None:
+    """Fill in the LV FRs (and their periodicity uncertainties) of a level whose variants come partly from a record:
+    a variant run here whose healthy or reference heart was taken from the record has none in its own study
+    record (SPEC 9, from the level's values)."""
+    lv = {n: v["metrics"]["LV"] for n, v in values.items()}
+    u = {n: v["periodicity"]["LV"] for n, v in values.items()}
+    frs = fractional_recoveries(study, lv, metrics=METRICS)
+    h = study.healthy
+    for n, v in values.items():
+        ref = study.variants[n].reference
+        for k in METRICS:
+            if v["fr"].get(k) is None and frs.get(n, {}).get(k) is not None:
+                v["fr"][k] = frs[n][k]
+                v.setdefault("fr_uncertainty", {})[k] = fractional_recovery_uncertainty(
+                    lv[n][k], lv[ref][k], lv[h][k], u[n][k], u[ref][k], u[h][k]
+                )
+
+
 def merged_findings(study, values: dict) -> list[dict]:
     """The findings of a level whose variants come partly from a record: recomputed from the values alone (each
     metric's periodicity uncertainty; an FR's where the values carry it, else unknown)."""
@@ -399,7 +419,9 @@ def main() -> None:
         elif not local:
             findings[level] = seed["findings"].get(level, [])
         else:
-            findings[level] = merged_findings(level_study(data, path, level, variants, paths), values[level])
+            whole = level_study(data, path, level, variants, paths)
+            merged_fr(whole, values[level])
+            findings[level] = merged_findings(whole, values[level])
     if args.dry_run:
         return
     levels = [lv for lv in levels if lv in values]
