@@ -258,7 +258,8 @@ def level_values(out: Path, variants, study) -> dict:
         m = run.read_metrics()
         values[name] = {
             "hash": (finished_record(out, name) or {}).get("hash"),  # the variant (case and start) it is
-            "commit": _common.commit(),
+            "commit": _common.commit(),  # of the benchmark run that first recorded it
+            "created": (m.get("provenance") or {}).get("created"),  # when the variant finished
             "dofs": m.get("dofs"),
             "cycles": m.get("cycles"),
             # the path to the periodic state and its cost (solver totals over the whole run, start included)
