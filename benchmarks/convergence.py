@@ -576,11 +576,16 @@ def main() -> None:
             margin = "" if diff is None else f" ({diff:+.3g}" + ("" if u is None else f" ± {u:.2g}") + ")"
             cells.append("" if g is None else g["verdict"] + margin)
         lines.append(f"| {f['statement']} | " + " | ".join(cells) + " |")
-    _common.write("convergence", record, "\n".join(lines) + "\n")
-    _plot(values, est, levels)
+    # a run of some variants only writes its own record: the study's record (the one --record resumes from) keeps
+    # every variant
+    stem = "convergence" if set(VARIANTS) <= set(variants) else "convergence_" + "_".join(variants)
+    if stem != "convergence":
+        print(f"some variants only: recorded as {stem}, benchmarks/results/convergence.* left as it is")
+    _common.write(stem, record, "\n".join(lines) + "\n")
+    _plot(values, est, levels, stem)
 
 
-def _plot(values, est, levels) -> None:
+def _plot(values, est, levels, stem: str = "convergence") -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -611,7 +616,7 @@ def _plot(values, est, levels) -> None:
         ax.set_xlabel("unknowns")
         ax.set_title(q)
     axes[0].legend(fontsize=6)
-    save_figure(fig, _common.RESULTS / "convergence.png")
+    save_figure(fig, _common.RESULTS / f"{stem}.png")
 
 
 if __name__ == "__main__":
