@@ -459,17 +459,14 @@ class SysPulModel:
         ``t_n`` (states ``x_prev``, ``x_n``, ``dt_prev`` apart) to zero, at most 1; None where it says nothing
         (the drop not rising) and for a closure (its open side, ``dp = q R_min``, is flat).
         """
-        R, found, event = self.params.R_valve_max, [], False
+        R, found, event, closure = self.params.R_valve_max, [], False, False
         for i in (Q_MV, Q_AV, Q_TV, Q_PV):
-            if (x_n[i] > 0.0) != (x_np1[i] > 0.0):
-                event = True
-            if not (x_n[i] <= 0.0 < x_np1[i]) or x_prev is None:
+            was_open, is_open = x_n[i] > 0.0, x_np1[i] > 0.0
+            if was_open == is_open:
                 continue
-            dp_prev, dp_n = R * x_prev[i], R * x_n[i]
-            rate = (dp_n - dp_prev) / dt_prev
-            if rate > 0.0:
-                found.append(min(-dp_n / rate / dt, 1.0))
-        closure = any((x_n[i] > 0.0) and not (x_np1[i] > 0.0) for i in (Q_MV, Q_AV, Q_TV, Q_PV))
+            event, closure = True, closure or was_open
+            if is_open and x_prev is not None and (rate := R * (x_n[i] - x_prev[i]) / dt_prev) > 0.0:
+                found.append(min(-R * x_n[i] / rate / dt, 1.0))
         return event, (min(found) if found and not closure else None)
 
     # ---------------------------------------------------------------- chambers
