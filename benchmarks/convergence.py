@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import argparse
 import copy
-import hashlib
 import json
 import os
 import sys
@@ -42,7 +41,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _common  # noqa: E402
 
 from heartpatch.checkpoint import load_checkpoint, write_start_state  # noqa: E402
-from heartpatch.config.hashing import read_start_state  # noqa: E402
+from heartpatch.config.hashing import file_digest, read_start_state  # noqa: E402
 from heartpatch.convergence import (  # noqa: E402
     CHAMBERS,
     METRICS,
@@ -209,10 +208,6 @@ def read_seed(record_path: Path, mode: str, calibration: Path) -> dict:
     }
 
 
-def file_digest(path: Path) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
-
-
 def seeded_variants(seed: dict, level: str, study, out: Path) -> dict:
     """The variants of ``level`` taken from the record: there, not finished under ``out``, the same variant (the
     record's hash, where it has one, is this study's: same case, same start), and no variant run here starts from
@@ -258,7 +253,7 @@ def level_values(out: Path, variants, study) -> dict:
         m = run.read_metrics()
         values[name] = {
             "hash": (finished_record(out, name) or {}).get("hash"),  # the variant (case and start) it is
-            "commit": _common.commit(),  # of the benchmark run that first recorded it
+            "commit": _common.commit(),  # of the benchmark run that wrote this record from the runs here
             "created": (m.get("provenance") or {}).get("created"),  # when the variant finished
             "dofs": m.get("dofs"),
             "cycles": m.get("cycles"),
@@ -396,7 +391,8 @@ def main() -> None:
             else warm_starts(data, path, root, levels, level, variants, seeded, seed.get("unfinished"))
         )
         paths = {n: p for n, (p, _) in starts.items()}
-        seeded[level] = seeded_variants(seed, level, level_study(data, path, level, variants, paths), out)
+        whole = level_study(data, path, level, variants, paths)
+        seeded[level] = seeded_variants(seed, level, whole, out)
         to_run = [n for n in variants if n not in seeded[level]]
         took = f"; from the record: {', '.join(seeded[level])}" if seeded[level] else ""
         if args.dry_run:
@@ -406,7 +402,7 @@ def main() -> None:
         print(f"=== level {level} ({args.mode}): {len(to_run)} variants -> {out}{took}", flush=True)
         if to_run and not args.no_run:
             run_level(data, path, level, to_run, out, args.jobs, args.ranks_per_job, paths)
-        local, study = {}, level_study(data, path, level, to_run, paths)
+        local, study = {}, whole.select(to_run)
         if to_run and (out / "study.json").is_file():
             local = level_values(out, to_run, study)
         elif not seeded[level]:
@@ -420,7 +416,6 @@ def main() -> None:
         elif not local:
             findings[level] = seed["findings"].get(level, [])
         else:
-            whole = level_study(data, path, level, variants, paths)
             merged_fr(whole, values[level])
             findings[level] = merged_findings(whole, values[level])
     if args.dry_run:

@@ -183,6 +183,7 @@ def test_a_convergence_record_seeds_only_the_same_variants_of_the_same_study(tmp
     import json
     import tomllib
 
+    from heartpatch.config.hashing import file_digest
     from heartpatch.study import parse_study
 
     mod = _benchmark()
@@ -211,7 +212,7 @@ patch = { kind = "transmural", activation = 0.1 }
     record = {
         "mode": "quasistatic",
         "commit": "abc1234",
-        "calibration_digest": mod.file_digest(calibration),
+        "calibration_digest": file_digest(calibration),
         "values": {"coarse": values},
     }
     path = tmp_path / "convergence.json"
