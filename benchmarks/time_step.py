@@ -144,12 +144,10 @@ def main() -> None:
         "remarks": args.remark,
         "start": str(start),
         "seconds": time.perf_counter() - t0,
-        **record[modes[0]],
-        "valve_events": {mode: record[mode] for mode in modes},
+        "valve_events": record,
     }
-    stem = f"time_step_{args.resolution}" + ("" if modes == ["step"] else f"_{'_'.join(modes)}")
-    stem = f"time_step_{args.resolution}_events" if len(modes) > 1 else stem
-    _common.write(stem, data, "\n".join(to_markdown(data, factors, mode, len(modes) > 1) for mode in modes))
+    stem = f"time_step_{args.resolution}" + {("step",): "", ("land",): "_land"}.get(tuple(modes), "_events")
+    _common.write(stem, data, to_markdown(data, factors))
 
 
 def analyse(out: Path, factors: list[float], mode: str, name) -> dict:
@@ -183,28 +181,32 @@ def analyse(out: Path, factors: list[float], mode: str, name) -> dict:
     return {"runs": {f"{f:g}": r for f, r in runs.items()}, "analysis": analysis}
 
 
-def to_markdown(data: dict, factors: list[float], mode: str = "step", several: bool = False) -> str:
-    data = {**data, **data["valve_events"][mode]} if "valve_events" in data else data
-    lines = (
-        [
-            f"# Time-step error of the heartbeat ({data['resolution']} calibrated healthy heart, quasi-static)\n",
-            f"machine: {data['machine']}; commit {data['commit']}\n",
-            *(f"remark: {r}\n" for r in data["remarks"]),
-            f"Every run beats once from the same periodic state ({data['start']}); factor 1 = today's steps "
-            "(dt_active 5 ms, dt_passive 20 ms). Differences are the time-discretisation error alone. "
-            "valve_events 'land': a step across a valve opening or closure is taken again, shorter, until it is at most "
-            "dt_active / 8.\n",
-        ]
-        if mode == next(iter(data.get("valve_events", {mode: None})))
-        else []
-    )
-    lines += [
-        *([f"## valve_events = {mode}\n"] if several else []),
+def to_markdown(data: dict, factors: list[float]) -> str:
+    modes = data.get("valve_events") or {"step": data}  # records before valve_events: one mode, at the top
+    lines = [
+        f"# Time-step error of the heartbeat ({data['resolution']} calibrated healthy heart, quasi-static)\n",
+        f"machine: {data['machine']}; commit {data['commit']}\n",
+        *(f"remark: {r}\n" for r in data["remarks"]),
+        f"Every run beats once from the same periodic state ({data['start']}); factor 1 = today's steps "
+        "(dt_active 5 ms, dt_passive 20 ms). Differences are the time-discretisation error alone. "
+        "valve_events 'land': a step across a valve opening or closure is taken again, shorter, until it is at most "
+        "dt_active / 8.\n",
+    ]
+    for i, (mode, rec) in enumerate(modes.items()):
+        lines += (([""] if i else []) + [f"## valve_events = {mode}\n"]) if len(modes) > 1 else []
+        lines += mode_tables(rec, factors)
+    lines.append(f"\nwall time {data['seconds']:.0f} s")
+    return "\n".join(lines) + "\n"
+
+
+def mode_tables(rec: dict, factors: list[float]) -> list[str]:
+    """The runs of one valve_events mode and the error of each metric, as markdown lines."""
+    lines = [
         "| factor | dt_active ms | steps/beat | landings | s per beat | Newton its/step | factorizations |",
         "|---|---|---|---|---|---|---|",
     ]
     for f in factors:
-        r = data["runs"][f"{f:g}"]
+        r = rec["runs"][f"{f:g}"]
         lines.append(
             f"| {f:g} | {1e3 * r['dt_active_s']:.3g} | {r['steps']} | {r.get('valve_landings', 0)} "
             f"| {r['seconds_per_beat']:.1f} | {r['newton_iterations_per_step']:.2f} | {r['factorizations']} |"
@@ -215,16 +217,14 @@ def to_markdown(data: dict, factors: list[float], mode: str = "step", several: b
         f"| metric | {head} | observed order | rel. error estimate {head} |",
         "|---|" + "---|" * (2 * len(factors) + 1),
     ]
-    for name, a in data["analysis"].items():
+    for name, a in rec["analysis"].items():
         c, k = name.split()
-        vals = " | ".join(f"{data['runs'][f'{f:g}']['metrics'][c][k]:.6g}" for f in factors)
+        vals = " | ".join(f"{rec['runs'][f'{f:g}']['metrics'][c][k]:.6g}" for f in factors)
         est = a["relative_error_estimate"]
         errs = " | ".join("-" if est is None else f"{est[f]:+.1e}" for f in factors)
         order = "-" if a["order"] is None else f"{a['order']:.2f}"
         lines.append(f"| {name} | {vals} | {order} | {errs} |")
-    if not several or mode == list(data["valve_events"])[-1]:
-        lines.append(f"\nwall time {data['seconds']:.0f} s")
-    return "\n".join(lines) + "\n"
+    return lines
 
 
 if __name__ == "__main__":
