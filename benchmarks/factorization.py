@@ -32,7 +32,7 @@ import numpy as np  # noqa: E402
 from heartpatch.calibration.store import default_calibration_dir, stored_resolutions  # noqa: E402
 from heartpatch.config import load_case  # noqa: E402
 from heartpatch.heart import build_heart  # noqa: E402
-from heartpatch.solver import NewtonOptions  # noqa: E402
+from heartpatch.solver import NewtonOptions, factor_precision  # noqa: E402
 from petsc4py import PETSc  # noqa: E402
 
 #: MUMPS ICNTL(7) values: the sequential fill-reducing orderings
@@ -77,9 +77,10 @@ def timed_solve(ksp: PETSc.KSP, A: PETSc.Mat) -> tuple[PETSc.Vec, PETSc.Vec, flo
     return x, b, time.perf_counter() - t0
 
 
-def factorize(A: PETSc.Mat, ordering: int, cholesky: bool = False, blr: float = 0.0) -> dict:
+def factorize(A: PETSc.Mat, ordering: int, cholesky: bool = False, blr: float = 0.0, precision: str = "double") -> dict:
     """Analysis + numeric factorization of ``A`` by MUMPS with ``ordering`` (block low-rank at drop tolerance
-    ``blr`` if positive, as ``NewtonOptions.blr_tolerance`` sets it); times, fill and memory."""
+    ``blr`` if positive, as ``NewtonOptions.blr_tolerance`` sets it; in single precision if ``precision`` says so,
+    as ``NewtonOptions.factor_precision`` does); times, fill and memory."""
     ksp = PETSc.KSP().create(A.getComm())
     ksp.setOperators(A)
     ksp.setType("preonly")
@@ -95,18 +96,21 @@ def factorize(A: PETSc.Mat, ordering: int, cholesky: bool = False, blr: float = 
         F.setMumpsIcntl(35, 2)
         F.setMumpsCntl(7, blr)
     t0 = time.perf_counter()
-    pc.setUp()  # symbolic (analysis) + numeric
+    with factor_precision(pc, precision):
+        pc.setUp()  # symbolic (analysis) + numeric
     first = time.perf_counter() - t0
     # a second numeric factorization on the same pattern, as every refresh after the first
     A.assemble()
     pc.setReusePreconditioner(False)
     ksp.setOperators(A)
     t0 = time.perf_counter()
-    pc.setUp()
+    with factor_precision(pc, precision):
+        pc.setUp()
     numeric = time.perf_counter() - t0
     x, b, solve = timed_solve(ksp, A)
     entries, memory = F.getMumpsInfog(29), F.getMumpsInfog(22)
-    if blr > 0:  # how good a preconditioner the compressed factors are: one back-solve, then GMRES on K
+    approximate = blr > 0 or precision != "double"
+    if approximate:  # how good a preconditioner the approximate factors are: one back-solve, then GMRES on K
         res = A.createVecLeft()
         A.mult(x, res)
         res.axpy(-1.0, b)
@@ -120,13 +124,15 @@ def factorize(A: PETSc.Mat, ordering: int, cholesky: bool = False, blr: float = 
     ksp.destroy()  # one factorization alive at a time: the peak memory is that of a heartbeat's solver
     return {
         "ordering": ORDERINGS[ordering],
-        "factor": ("LDL^T" if cholesky else "LU") + (f" BLR {blr:g}" if blr > 0 else ""),
+        "factor": ("LDL^T" if cholesky else "LU")
+        + (f" BLR {blr:g}" if blr > 0 else "")
+        + (f" {precision}" if precision != "double" else ""),
         "first_s": first,
         "numeric_s": numeric,
         "solve_s": solve,
         "factor_entries": entries,
         "memory_mb": memory,
-        **({"preconditioner_residual": residual, "iterations": its, "gmres_s": gmres_s} if blr > 0 else {}),
+        **({"preconditioner_residual": residual, "iterations": its, "gmres_s": gmres_s} if approximate else {}),
         "x": x,
         "b": b,
     }
@@ -199,6 +205,12 @@ def main() -> None:
         help="block low-rank drop tolerances (CNTL(7)) to factorize with, automatic ordering, e.g. 1e-8,1e-6,1e-4: "
         "each row also gives one back-solve's residual on K and the GMRES iterations to 1e-10 it preconditions",
     )
+    ap.add_argument(
+        "--single",
+        action="store_true",
+        help="add the exact LU in single precision (MUMPS smumps, automatic ordering), with one back-solve's "
+        "residual on K and the GMRES iterations to 1e-10 it preconditions",
+    )
     ap.add_argument("--no-gamg", action="store_true", help="leave out the GMRES + GAMG row")
     ap.add_argument("--name", default=None, help="record name (default factorization_<resolution>)")
     args = ap.parse_args()
@@ -227,7 +239,16 @@ def main() -> None:
             flush=True,
         )
         rows.append(r)
-    best = min((r for r in rows if "BLR" not in r["factor"]), key=lambda r: r["numeric_s"])
+    if args.single:
+        r = factorize(A, 7, precision="single")
+        print(
+            f"automatic {r['factor']}: first {r['first_s']:.2f} s, numeric {r['numeric_s']:.2f} s, solve "
+            f"{r['solve_s']:.3f} s, {r['factor_entries']:.3g} entries, {r['memory_mb']} MB, ||K x - b|| / ||b|| = "
+            f"{r['preconditioner_residual']:.2e}, GMRES {r['iterations']} its to 1e-10 in {r['gmres_s']:.2f} s",
+            flush=True,
+        )
+        rows.append(r)
+    best = min((r for r in rows if r["factor"] == "LU"), key=lambda r: r["numeric_s"])
     S = A.copy()
     S.axpy(1.0, At)
     S.scale(0.5)
@@ -291,9 +312,9 @@ def main() -> None:
             f"| {r.get('iterations', '')} |"
         )
     lines.append(
-        "\nK x - b: one back-solve's relative residual on K (LDL^T of sym(K), BLR: how good a preconditioner of K the "
-        "factors are); Krylov its: GMRES iterations on K to the tolerance of the row (GAMG: 1e-8), or, for BLR rows, "
-        "preconditioned by the compressed factors to 1e-10."
+        "\nK x - b: one back-solve's relative residual on K (LDL^T of sym(K), BLR, single: how good a preconditioner "
+        "of K the factors are); Krylov its: GMRES iterations on K to the tolerance of the row (GAMG: 1e-8), or, for "
+        "BLR and single-precision rows, preconditioned by those factors to 1e-10."
     )
     _common.write(args.name or f"factorization_{args.resolution}", record, "\n".join(lines) + "\n")
 

@@ -49,6 +49,7 @@ def worker(args) -> None:
         "numerics.acceleration": args.acceleration,
         "numerics.jit": args.jit,
         "numerics.refresh": args.refresh,
+        "numerics.factor_precision": args.factor_precision,
     }
     if args.quadrature_degree:
         overrides["numerics.quadrature_degree"] = args.quadrature_degree
@@ -99,6 +100,7 @@ def worker(args) -> None:
         "jit": args.jit,
         "refresh": args.refresh,
         "blr_tolerance": args.blr,
+        "factor_precision": args.factor_precision,
         "run_seconds": t_run,
         "steps_total": len(r.t) - 1,
         "solves": st.solves,
@@ -156,6 +158,19 @@ PATHS = {
         "fast",
         "--refresh",
         "renewal",
+    ],
+    # the default path with the tangent's LU factors in single precision (numerics.factor_precision, 2026-12-18)
+    "current+renewal+single": [
+        "--acceleration",
+        "anderson",
+        "--predictor",
+        "quadratic",
+        "--jit",
+        "fast",
+        "--refresh",
+        "renewal",
+        "--factor-precision",
+        "single",
     ],
     "old-q3": ["--acceleration", "none", "--predictor", "linear", "--quadrature-degree", "3", "--jit", "default"],
 }
@@ -283,6 +298,9 @@ def main() -> None:
         "--refresh", default="iterations", choices=["iterations", "renewal"], help="worker: numerics.refresh"
     )
     ap.add_argument("--blr", type=float, default=0.0, help="worker: MUMPS BLR dropping tolerance (0: exact LU)")
+    ap.add_argument(
+        "--factor-precision", default="double", choices=["double", "single"], help="worker: numerics.factor_precision"
+    )
     ap.add_argument("--quadrature-degree", type=int, default=0, help="worker: numerics.quadrature_degree (0: default)")
     ap.add_argument(
         "--paths",

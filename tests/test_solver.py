@@ -74,6 +74,7 @@ def test_both_paths_reach_the_same_inflated_state(geometry):
         NewtonOptions(acceleration="anderson"),
         NewtonOptions(acceleration="anderson", blr_tolerance=1e-4),
         NewtonOptions(acceleration="anderson", refresh="renewal"),
+        NewtonOptions(acceleration="anderson", refresh="renewal", factor_precision="single"),
     ):
         mech = CardiacMechanics(geometry, neo_hookean, degree=1)
         solver = BorderedNewton(mech, options)
@@ -137,6 +138,45 @@ def test_jit_and_refresh_options_keep_the_hash_and_are_validated():
     assert "-ffast-math" not in flags and "-ffinite-math-only" not in flags  # NaN/Inf still show a diverged state
     with pytest.raises(ValueError, match="jit"):
         kernel_options("native")
+
+
+def test_single_precision_factors_are_single_and_precondition_the_double_tangent(geometry):
+    """``factor_precision = "single"``: the factors hold half the memory and solve K only to single precision (so
+    they are single), no other solver of the process is touched, and the heart's option hashes as "double"."""
+    from petsc4py import PETSc
+
+    from heartpatch.run import case_hash
+    from heartpatch.solver import factor_precision
+
+    mech = CardiacMechanics(geometry, neo_hookean, degree=2)
+    solvers = {}
+    for precision in ("double", "single", "double"):
+        solver = BorderedNewton(mech, NewtonOptions(factor_precision=precision))
+        mech.set_pressures({"LV": 1.0})
+        solver._jacobian()
+        F = solver.ksp.getPC().getFactorMatrix()
+        b = solver.A.createVecLeft()
+        b.setRandom()
+        x = solver.A.createVecRight()
+        solver.ksp.solve(b, x)
+        r = solver.A.createVecLeft()
+        solver.A.mult(x, r)
+        r.axpy(-1.0, b)
+        solvers.setdefault(precision, []).append((F.getMumpsInfog(22), r.norm() / b.norm()))
+    (mem_d, res_d), (mem_d2, res_d2) = solvers["double"]
+    ((mem_s, res_s),) = solvers["single"]
+    assert res_d < 1e-11 and res_d2 < 1e-11  # the double solver after a single one is still double
+    assert 1e-9 < res_s < 1e-2
+    assert mem_s < 0.7 * mem_d
+    assert not PETSc.Options().hasName("heartpatch_solid_pc_precision")  # the option lived for the factorization
+    with factor_precision(solver.ksp.getPC(), "double"):
+        assert not PETSc.Options().hasName("heartpatch_solid_pc_precision")
+    single = CaseConfig.model_validate({"numerics": {"factor_precision": "single"}})
+    assert case_hash(single) == case_hash(CaseConfig.model_validate({}))
+    with pytest.raises(ValueError):
+        CaseConfig.model_validate({"numerics": {"factor_precision": "half"}})
+    with pytest.raises(ValueError, match="factor_precision"):
+        NewtonOptions(factor_precision="half")
 
 
 def test_renewal_rule_prices_a_refresh_by_the_problem_size_not_the_clock(geometry):

@@ -379,6 +379,7 @@ def build_heart(
         acceleration=num.acceleration,
         newton=num.newton,
         refresh=num.refresh,
+        factor_precision=num.factor_precision,
     )
     if active_law is not None:
         # the activations as possible multipliers (SPEC 8 activation inverse): S_a is linear in alpha

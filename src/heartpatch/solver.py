@@ -19,12 +19,12 @@ It is solved by the Schur complement on the few multipliers, reusing the solid's
 Where the time goes: assembling ``K`` costs ~30x a residual and factorizing it ~100x, a back-solve ~3x
 (measured, P2). So by default ``K`` and its factorization are kept across Newton iterations *and* solves
 (modified Newton) and refreshed only when the contraction of the residual gets poor, when the residual grows,
-or after ``max_reuse`` solves; the bordered Schur step is always exact in the constraint.
+or after ``max_reuse`` solves; the bordered Schur step is always exact in the constraint. As the factors serve a
+stale ``K`` anyway, they may be single-precision ones (``factor_precision``: half the memory and factorization time).
 
 ``newton="full"`` is Newton's method proper: a fresh tangent (assembly, factorization, ``K^-1 G``) at every
-iteration, so the convergence is quadratic near the solution (the tangent is the exact derivative of the residual,
-the bordered multiplier block included); the price is one factorization per iteration. It is the mode for stiff
-problems where the stale tangent of modified Newton contracts poorly (the volumetric penalty).
+iteration, quadratic near the solution at one factorization per iteration; the mode for stiff problems where the
+stale tangent of modified Newton contracts poorly (the volumetric penalty).
 
 Mixed u-p (:mod:`heartpatch.mechanics`, ``incompressibility = "mixed"``): the solver works on the global vector of
 the unknown ``w = (u, p)`` unchanged (the pressure rows are part of ``K``, the Schur complement is on the cavity
@@ -32,13 +32,10 @@ multipliers only); the saddle-point ``K`` (zero pressure block for J = 1) is fac
 default threshold pivoting.
 
 ``line_search="energy"`` (with ``newton="full"``) accepts a step by the energy's slope along it instead of the
-residual norm: for the pure-displacement penalty (the Land et al. 2015 ellipsoid, kappa = 1e4 kPa = 1000 C) the
-Newton step from the last load step raises |R| ~50-500x (kappa (J - 1) of the linearised rotation) although it
-leads to the solution, so residual backtracking accepts only short fractions of it and stalls. Measured on the
-coarse ellipsoid, problem 2, 10 kPa (benchmarks/results/land_ellipsoid.md): residual backtracking converged only
-load increments of 0.031 kPa (14-17 iterations each); the energy line search converges 0.25 kPa increments in
-6-23 iterations and the whole problem in 40 steps with 266 iterations (238 factorizations, 68 s CPU), the last
-ones quadratic; modified Newton had not finished after 85 s CPU. Off by default: the heart's solves are unchanged.
+residual norm: for the pure-displacement penalty (the Land et al. 2015 ellipsoid, kappa = 1000 C) the Newton step
+raises |R| ~50-500x (kappa (J - 1) of the linearised rotation) although it leads to the solution, so residual
+backtracking stalls on short fractions of it (coarse ellipsoid, problem 2: 0.031 kPa increments against the energy
+search's 0.25 kPa, 40 steps, 238 factorizations; benchmarks/results/land_ellipsoid.md). Off by default.
 
 ``acceleration="anderson"`` keeps that iteration and its cost (one residual and one back-solve per iteration)
 but combines each step with the last few (Anderson acceleration, type II): on a linear problem this is GMRES
@@ -53,6 +50,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -68,6 +66,10 @@ from heartpatch.errors import ConvergenceError, SolverError
 VolumeTarget = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
 
 
+#: precisions of the tangent's factorization (:class:`NewtonOptions` ``factor_precision``)
+FACTOR_PRECISIONS = ("double", "single")
+
+
 @dataclass
 class NewtonOptions:
     """Settings of the bordered Newton solver.
@@ -76,17 +78,14 @@ class NewtonOptions:
     ----------
     rtol, atol : float
         Converged when ``||R|| <= max(atol, rtol * ||R_0||)`` (``R_0``: residual at the start of the solve, or
-        ``residual_scale`` or the norm of a 1 kPa endocardial load if larger) and every volume constraint holds to ``vtol`` relative.
+        ``residual_scale`` or the norm of a 1 kPa endocardial load if larger) and every volume constraint holds.
     vtol : float
         Relative tolerance of the volume constraints ``|V_c - W_c| <= vtol * max(W_c, 1 mm^3)``.
     max_iterations : int
         Newton iterations per solve before :class:`ConvergenceError`.
-    reuse_jacobian : bool
-        Modified Newton: keep ``K`` and its factorization across iterations and solves.
-    refresh_ratio : float
-        With a reused ``K``, refresh it when ``||R_{k+1}|| / ||R_k||`` exceeds this.
-    max_reuse : int
-        Refresh ``K`` at least every this many solves.
+    reuse_jacobian, refresh_ratio, max_reuse : bool, float, int
+        Modified Newton: keep ``K`` and its factorization across iterations and solves, refreshed when
+        ``||R_{k+1}|| / ||R_k||`` exceeds ``refresh_ratio`` and at least every ``max_reuse`` solves.
     linear_solver : str
         PETSc direct solver package for ``K`` ("mumps" or "superlu_dist").
     acceleration : str
@@ -120,6 +119,10 @@ class NewtonOptions:
         MUMPS only: > 0 factorizes ``K`` block low-rank with this dropping tolerance (CNTL(7)); an approximate
         factorization, i.e. a preconditioner for the accelerated path (default heart: 1e-5 gives a relative
         solve error of ~3e-3 at 2/3 of the factorization and 1/2 of the back-solve time of the exact LU).
+    factor_precision : str
+        "double" (default) or "single": ``K`` factorized in single precision (:func:`factor_precision`), a
+        preconditioner of the double-precision ``K`` that modified Newton (a stale ``K`` already) absorbs: the same
+        residual, tolerances and converged state, half the factors' memory (benchmarks/results/factorization_*.md).
     anderson_keep : bool
         Keep the Anderson history across solves while the tangent is kept (the secant pairs are pairs of
         iterates of one solve; they carry the tangent's change to the next load step).
@@ -156,21 +159,46 @@ class NewtonOptions:
     refresh_cost: float = 0.0
     anderson_keep: bool = True
     blr_tolerance: float = 0.0
+    factor_precision: str = "double"
     newton: str = "modified"
     line_search: str = "residual"
     search_tolerance: float = 0.8
 
     def __post_init__(self):
-        if self.acceleration not in ("none", "anderson"):
-            raise ValueError(f"acceleration must be 'none' or 'anderson' (got {self.acceleration!r})")
-        if self.newton not in ("modified", "full"):
-            raise ValueError(f"newton must be 'modified' or 'full' (got {self.newton!r})")
-        if self.refresh not in ("iterations", "renewal"):
-            raise ValueError(f"refresh must be 'iterations' or 'renewal' (got {self.refresh!r})")
-        if self.line_search not in ("residual", "energy"):
-            raise ValueError(f"line_search must be 'residual' or 'energy' (got {self.line_search!r})")
+        for name, allowed in (
+            ("acceleration", ("none", "anderson")),
+            ("newton", ("modified", "full")),
+            ("refresh", ("iterations", "renewal")),
+            ("factor_precision", FACTOR_PRECISIONS),
+            ("line_search", ("residual", "energy")),
+        ):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{name} must be one of {allowed} (got {getattr(self, name)!r})")
         if self.newton == "full" and self.acceleration != "none":
             raise ValueError("newton = 'full' takes a fresh tangent at every iteration: acceleration must be 'none'")
+
+
+@contextmanager
+def factor_precision(pc: PETSc.PC, precision: str):
+    """Factorize ``pc`` (LU or Cholesky, its solver type set) in ``precision``, "double" or "single", in this context.
+
+    PETSc reads a direct solver's precision (MUMPS' smumps, SuperLU_DIST's single) only from its options database,
+    ``-pc_precision`` under the factor matrix's prefix, when it factorizes: the option lives for the context alone."""
+    if precision == "double":  # PETSc's default: the path before, untouched
+        yield
+        return
+    pc.setFactorSetUpSolverType()  # the factor matrix exists, with its prefix
+    opts = PETSc.Options()
+    key = f"{pc.getFactorMatrix().getOptionsPrefix() or ''}pc_precision"
+    before = opts.getString(key) if opts.hasName(key) else None
+    opts[key] = precision
+    try:
+        yield
+    finally:
+        if before is None:
+            opts.delValue(key)
+        else:
+            opts[key] = before
 
 
 @dataclass
@@ -279,7 +307,8 @@ class BorderedNewton:
             self._configure_factor()
         t1 = time.perf_counter()
         self.stats.t_jacobian += t1 - t0
-        self.ksp.getPC().setUp()  # the numeric factorization (symbolic once, the pattern is fixed)
+        with factor_precision(self.ksp.getPC(), self.options.factor_precision):
+            self.ksp.getPC().setUp()  # the numeric factorization (symbolic once, the pattern is fixed)
         dt = time.perf_counter() - t1
         self.stats.t_factor += dt
         self.stats.t_factor_solve += dt

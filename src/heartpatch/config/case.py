@@ -209,8 +209,7 @@ class NumericsConfig(Section):
     reuse_jacobian: bool = True
     linear_solver: Literal["mumps", "superlu_dist"] = "mumps"
     #: "anderson" (default): Anderson-accelerated modified Newton (GMRES-like, preconditioned by the last LU: the same
-    #: converged state with ~1/3 fewer iterations and back-solves, benchmarks/results/heartbeat_paths.md); "none":
-    #: plain modified Newton (the path before, kept for comparison). Hashed as "none" (:data:`HASH_AS`).
+    #: state with ~1/3 fewer iterations, heartbeat_paths.md); "none": plain modified Newton. Hashed as "none" (HASH_AS).
     acceleration: Literal["none", "anderson"] = "anderson"
     #: "penalty": pure displacement with the law's own volumetric stress (S_p); "mixed": Taylor-Hood P2-P1 u-p with
     #: the hydrostatic pressure the multiplier of the same volumetric law (no volumetric locking; degree 2 only)
@@ -221,12 +220,13 @@ class NumericsConfig(Section):
     #: fast-math flags: the tangent in ~0.6x the time, the same converged state) or "default" (DOLFINx's -O2, the
     #: path before). Hashed as "default" (:data:`HASH_AS`).
     jit: Literal["fast", "default"] = "fast"
-    #: with acceleration, when the tangent is refreshed: "renewal" (default; once a solve costs more than the
-    #: average since the last refresh, the refresh's cost included (a model of the measured cost, so every
-    #: rank and every run refresh alike: solver.NewtonOptions.refresh_cost): -7 % run time on the default heart,
-    #: -8 % on the coarse one, benchmarks/results/heartbeat_paths.md) or "iterations" (after a solve of more than 4
-    #: iterations, the rule before). Either converges to the same state: hashed as "iterations" (:data:`HASH_AS`).
+    #: with acceleration, when the tangent is refreshed: "renewal" (default; once a solve costs more than the average
+    #: since the last refresh, a modelled refresh cost included; -7 % run time on the default heart) or "iterations"
+    #: (after a solve of > 4 iterations, the rule before). Hashed as "iterations" (HASH_AS), as both converge alike.
     refresh: Literal["iterations", "renewal"] = "renewal"
+    #: the tangent's LU factors in "double" or "single" precision (preconditioning the tangent; hashed as "double")
+    factor_precision: Literal["double", "single"] = "double"
+    factor_precision: Literal["double", "single"] = "double"
 
     @model_validator(mode="after")
     def _mixed_needs_p2(self):

@@ -39,6 +39,7 @@ HASH_NEUTRAL: dict[tuple[str, ...], object] = {
     # solver paths of the same converged state (issue 13; also in HASH_AS)
     ("numerics", "jit"): "default",
     ("numerics", "refresh"): "iterations",
+    ("numerics", "factor_precision"): "double",
     ("heartbeat", "surrogate"): "syspul",
     # a dynamic run from rest without a quasi-static lead-in (issue 14 item 5; quasi-static runs: HASH_AS_QUASISTATIC)
     ("heartbeat", "lead_in"): "none",
@@ -60,6 +61,7 @@ HASH_AS: dict[tuple[str, ...], object] = {
     ("numerics", "acceleration"): "none",
     ("numerics", "jit"): "default",
     ("numerics", "refresh"): "iterations",
+    ("numerics", "factor_precision"): "double",
     # the path to the periodic state, not the state (the periodicity uncertainty measures what is left)
     ("heartbeat", "surrogate"): "syspul",
 }
