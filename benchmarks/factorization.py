@@ -230,17 +230,9 @@ def main() -> None:
             flush=True,
         )
         rows.append(r)
-    for tol in [float(x) for x in args.blr.split(",") if x]:
-        r = factorize(A, 7, blr=tol)
-        print(
-            f"automatic {r['factor']}: first {r['first_s']:.2f} s, numeric {r['numeric_s']:.2f} s, solve "
-            f"{r['solve_s']:.3f} s, {r['factor_entries']:.3g} entries, {r['memory_mb']} MB, ||K x - b|| / ||b|| = "
-            f"{r['preconditioner_residual']:.2e}, GMRES {r['iterations']} its to 1e-10 in {r['gmres_s']:.2f} s",
-            flush=True,
-        )
-        rows.append(r)
-    if args.single:
-        r = factorize(A, 7, precision="single")
+    approximate = [{"blr": float(x)} for x in args.blr.split(",") if x] + ([{"precision": "single"}] * args.single)
+    for kw in approximate:  # BLR, single precision: approximate factors, measured as preconditioners of K
+        r = factorize(A, 7, **kw)
         print(
             f"automatic {r['factor']}: first {r['first_s']:.2f} s, numeric {r['numeric_s']:.2f} s, solve "
             f"{r['solve_s']:.3f} s, {r['factor_entries']:.3g} entries, {r['memory_mb']} MB, ||K x - b|| / ||b|| = "

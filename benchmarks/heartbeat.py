@@ -159,21 +159,12 @@ PATHS = {
         "--refresh",
         "renewal",
     ],
-    # the default path with the tangent's LU factors in single precision (numerics.factor_precision, 2026-12-18)
-    "current+renewal+single": [
-        "--acceleration",
-        "anderson",
-        "--predictor",
-        "quadratic",
-        "--jit",
-        "fast",
-        "--refresh",
-        "renewal",
-        "--factor-precision",
-        "single",
-    ],
     "old-q3": ["--acceleration", "none", "--predictor", "linear", "--quadrature-degree", "3", "--jit", "default"],
 }
+
+
+# the default path with the tangent's LU factors in single precision (numerics.factor_precision, 2026-12-18)
+PATHS["current+renewal+single"] = [*PATHS["current+renewal"], "--factor-precision", "single"]
 
 
 def _metric_diff(a: dict, b: dict) -> float:
