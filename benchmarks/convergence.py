@@ -359,6 +359,13 @@ def main() -> None:
         "and --out has not finished is taken from it, not run, and its periodic 0D state warm-starts the next level, "
         "so the study goes on across machines from the committed record (same mode and calibration)",
     )
+    ap.add_argument(
+        "--factor-precision",
+        choices=("double", "single"),
+        default="double",
+        help="numerics.factor_precision of every run: 'single' factorizes faster in half the memory and converges to "
+        "the same states (hash-neutral: the record's variants stay the same ones)",
+    )
     ap.add_argument("--dry-run", action="store_true", help="print the plan and stop")
     ap.add_argument(
         "--no-run",
@@ -379,6 +386,7 @@ def main() -> None:
         args.calibration = default_calibration_dir(ref) / "healthy.toml"
         print(f"calibration on every mesh: {args.calibration} (the stored '{ref}' calibration)")
     data, path = study_of(levels, args.calibration, args.mode)
+    data["base"].setdefault("numerics", {})["factor_precision"] = args.factor_precision
     root = args.out / args.mode
 
     seed = read_seed(args.record, args.mode, args.calibration) if args.record else {}
