@@ -142,13 +142,18 @@ def warm_starts(
     for name in variants:
         if own.get(name) in ("cached", "resume"):
             continue
+        partial_file = root / "starts" / f"{level}_partial" / f"{name}.json"
         partial = (partials or {}).get(level, {}).get(name)
         if partial is not None:  # its own run, unfinished on another machine: from its last finished beat
-            starts[name] = (
-                write_start_state(root / "starts" / f"{level}_partial" / f"{name}.json", partial["state_x"]),
-                f"{level} after {partial['cycles']} beats",
-            )
+            origin = f"{level} after {partial['cycles']} beats"
+            starts[name] = (write_start_state(partial_file, partial["state_x"], origin=origin), origin)
             continue
+        done = finished_record(root / level, name)
+        if done is not None and partial_file.is_file():  # finished here from such a start: kept, not run again
+            if level_study(data, path, level, [name], {name: partial_file}).variants[name].hash == done.get("hash"):
+                origin = json.loads(partial_file.read_text()).get("origin", f"{level}, its own earlier beats")
+                starts[name] = (partial_file, origin)
+                continue
         for coarser in reversed(before):
             ckpt = variant_run(root / coarser, name).checkpoint
             if finished_record(root / coarser, name) is not None and ckpt.is_file():

@@ -265,3 +265,19 @@ def test_an_unfinished_run_is_kept_in_the_record_and_resumed_from_its_last_beat(
     start, source = starts["basic"]
     assert source == "fine after 2 beats" and np.array_equal(read_start_state(start), x)
     assert mod.warm_starts(data, path, root, ["coarse", "fine"], "fine", ["basic"], {}, {}) == {}  # nothing to go on
+    # finished here from that start, then run again from a record that no longer holds it unfinished: the variant is
+    # kept as it finished (the start it ran from, so the same hash), not run again from the coarser mesh
+    done = root / "fine" / "variants" / "basic"
+    done.mkdir(parents=True)
+    same = mod.level_study(data, path, "fine", ["basic"], {"basic": start}).variants["basic"].hash
+    (done / "variant.json").write_text(json.dumps({"name": "basic", "hash": same}))
+    (done / "metrics.json").write_text("{}")
+    coarse = root / "coarse" / "variants" / "basic"
+    coarse.mkdir(parents=True)
+    (coarse / "variant.json").write_text(json.dumps({"name": "basic", "hash": "x"}))
+    (coarse / "metrics.json").write_text("{}")
+    np.savez(coarse / "checkpoint.npz", state__x=x + 1.0)
+    kept = mod.warm_starts(data, path, root, ["coarse", "fine"], "fine", ["basic"], {}, {})
+    assert kept["basic"] == (start, "fine after 2 beats")
+    (done / "variant.json").write_text(json.dumps({"name": "basic", "hash": "another start"}))
+    assert mod.warm_starts(data, path, root, ["coarse", "fine"], "fine", ["basic"], {}, {})["basic"][1] == "coarse"
