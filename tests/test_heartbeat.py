@@ -110,6 +110,40 @@ def test_restart_reproduces_the_state(one_beat, tmp_path):
     hb.t = t_save
 
 
+def test_a_run_resumed_at_a_cycle_end_continues_as_the_uninterrupted_run(tmp_path):
+    """A run stopped in its second cycle and resumed from the checkpoint of the first takes the same steps and
+    reaches the same state, bit for bit, as the run not stopped: a cycle end is a restart point (no predictor
+    history, a fresh tangent) and the residual's scale is the reference configuration's, not the first solve's
+    state's. Shown where it mattered: the fibrotic tiny heart, large steps, single-precision factors; the two once
+    parted at the 29th step (11 Newton iterations against 10), then took 16 steps against 17 to the cycle end."""
+    from _cases import FAST_BEATS, tiny_case
+
+    from heartpatch.config import load_case
+    from heartpatch.run import beat, prepare_run
+
+    path = tmp_path / "fibrotic.toml"
+    beats = {**FAST_BEATS, "max_cycles": 2, "min_cycles": 2}
+    numerics = {"degree": 1, "factor_precision": "single"}
+    path.write_text(tiny_case("fibrotic", numerics=numerics, heartbeat=beats, infarct={"kappa": 10.7}))
+    cfg = load_case(path)
+
+    def stopped(k, t, phase):
+        if k == 1 and t > 1.3:
+            raise KeyboardInterrupt  # as a kill: the checkpoint of cycle 1 is all that is left
+
+    whole = prepare_run(cfg, tmp_path / "whole")
+    beat(whole)
+    with pytest.raises(KeyboardInterrupt):
+        beat(prepare_run(cfg, tmp_path / "killed"), progress=stopped)
+    resumed = prepare_run(cfg, tmp_path / "killed")
+    assert resumed.resumed and len(resumed.heartbeat.result.cycle_start_index) == 1
+    beat(resumed)
+    a, b = whole.heartbeat.result, resumed.heartbeat.result
+    assert b.newton_iterations == a.newton_iterations and b.t == a.t
+    assert np.array_equal(np.asarray(b.states), np.asarray(a.states))
+    assert np.array_equal(b.p["LV"], a.p["LV"]) and np.array_equal(b.p["RV"], a.p["RV"])
+
+
 def test_checkpoint_for_another_mesh_is_refused(one_beat, tmp_path):
     _, _, ckpt, cache = one_beat
     case = dict(CASE, numerics={"degree": 2})

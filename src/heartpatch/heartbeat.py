@@ -599,6 +599,11 @@ class CoupledHeartbeat:
                 self.result.acceleration = self.correct_circulation(history=history, move_ventricles=True)
             if not (from_rest and k == 0):
                 history.append((self._cycle_start_state, self._cycle_end_state))
+            # a cycle end is a restart point: the next cycle begins with what a checkpoint holds and nothing else
+            # (no predictor history, a fresh tangent), so a run resumed from it continues as this one does. With
+            # single-precision factors a stale tangent carried on decided step cuts otherwise (16 vs 17 steps)
+            self._previous = self._before_previous = None
+            self.solver.invalidate_jacobian()
             if on_cycle is not None:
                 on_cycle(k)  # e.g. a checkpoint: taken after the correction, so a resumed run continues alike
             if periodic:

@@ -26,16 +26,14 @@ stale ``K`` anyway, they may be single-precision ones (``factor_precision``: hal
 iteration, quadratic near the solution at one factorization per iteration; the mode for stiff problems where the
 stale tangent of modified Newton contracts poorly (the volumetric penalty).
 
-Mixed u-p (:mod:`heartpatch.mechanics`, ``incompressibility = "mixed"``): the solver works on the global vector of
-the unknown ``w = (u, p)`` unchanged (the pressure rows are part of ``K``, the Schur complement is on the cavity
-multipliers only); the saddle-point ``K`` (zero pressure block for J = 1) is factorized by MUMPS with its
-default threshold pivoting.
+Mixed u-p (``incompressibility = "mixed"``): the solver works on the unknown ``w = (u, p)`` unchanged (the pressure
+rows are part of ``K``, the Schur complement is on the cavity multipliers only); MUMPS factorizes the saddle-point
+``K`` (zero pressure block for J = 1) with its default threshold pivoting.
 
-``line_search="energy"`` (with ``newton="full"``) accepts a step by the energy's slope along it instead of the
-residual norm: for the pure-displacement penalty (the Land et al. 2015 ellipsoid, kappa = 1000 C) the Newton step
-raises |R| ~50-500x (kappa (J - 1) of the linearised rotation) although it leads to the solution, so residual
-backtracking stalls on short fractions of it (coarse ellipsoid, problem 2: 0.031 kPa increments against the energy
-search's 0.25 kPa, 40 steps, 238 factorizations; benchmarks/results/land_ellipsoid.md). Off by default.
+``line_search="energy"`` (with ``newton="full"``) accepts a step by the energy's slope along it, not the residual
+norm: for the pure-displacement penalty (Land et al. 2015 ellipsoid, kappa = 1000 C) the Newton step raises |R|
+~50-500x although it leads to the solution, and residual backtracking stalls on short fractions of it (problem 2:
+0.031 kPa increments against 0.25 kPa, 238 factorizations; benchmarks/results/land_ellipsoid.md). Off by default.
 
 ``acceleration="anderson"`` keeps that iteration and its cost (one residual and one back-solve per iteration)
 but combines each step with the last few (Anderson acceleration, type II): on a linear problem this is GMRES
@@ -435,14 +433,17 @@ class BorderedNewton:
         return refresh / max(iteration, 1e-12)
 
     def _load_scale(self) -> float:
-        """Norm of the load vector of 1 kPa on every endocardium: the residual's natural scale."""
+        """Norm of the load vector of 1 kPa on every endocardium at u = 0: the residual's natural scale (at the first
+        solve's state, a follower load's, it gave a resumed run another tolerance than the run that wrote it)."""
         if self._scale is None:
-            total = 0.0
+            total, w = 0.0, self.mech.unknown
+            now, w.x.array[:] = w.x.array.copy(), 0.0
             work = fem_petsc.create_vector(self.mech.space)
             for c in self.mech.cavities:
                 self._assemble_vector(work, self.mech.G[c])
                 total += work.norm()
             work.destroy()
+            w.x.array[:] = now
             self._scale = total if total > 0 else 1.0
         return self._scale
 
