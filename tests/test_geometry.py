@@ -335,6 +335,10 @@ def test_cache_hit_is_used_and_atomic(biv, cache_root, monkeypatch):
     assert again.mesh_hash == biv.mesh_hash
     assert again.mesh.topology.index_map(0).size_global == biv.mesh.topology.index_map(0).size_global
     assert {n: again.facet_count(n) for n in again.markers} == {n: biv.facet_count(n) for n in biv.markers}
+    # the run that generated the mesh got it as read back from the cache: the same numbering as every later run
+    # (so the same round-off: a first run and a resumed one continue alike)
+    assert np.array_equal(again.mesh.geometry.x, biv.mesh.geometry.x)
+    assert np.array_equal(again.mesh.geometry.dofmap, biv.mesh.geometry.dofmap)
     with pytest.raises(AssertionError, match="cached"):  # other parameters: a different hash, a cache miss
         geo.biv_ellipsoid(geo.BiVParameters(rv_wall=4.5), resolution="coarse", cache_dir=cache_root)
 

@@ -49,9 +49,13 @@ def cached_geometry(
     if hit:
         return read_geometry(entry, comm)
     geometry = generate()
-    if entry is not None:
-        store_atomically(geometry, entry)
-    return geometry
+    if entry is None:
+        return geometry
+    # the run that generated the mesh reads it back like every later run: the same cell and dof numbering, so the
+    # same round-off (a built mesh's numbering differs, and with single-precision factors a large-step tiny heart
+    # then took another step at a valve landing: EDV 7e-4 off between the first run and a resumed one)
+    store_atomically(geometry, entry)
+    return read_geometry(entry, comm)
 
 
 def store_atomically(geometry: Geometry, entry: Path) -> None:
