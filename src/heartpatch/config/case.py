@@ -224,8 +224,8 @@ class NumericsConfig(Section):
     #: since the last refresh, a modelled refresh cost included; -7 % run time on the default heart) or "iterations"
     #: (after a solve of > 4 iterations, the rule before). Hashed as "iterations" (HASH_AS), as both converge alike.
     refresh: Literal["iterations", "renewal"] = "renewal"
-    #: the tangent's LU factors in "double" or "single" precision (preconditioning the tangent; hashed as "double")
-    factor_precision: Literal["double", "single"] = "double"
+    #: the tangent's LU factors in "single" (default; -35 % factorization time) or "double" (hashed as "double")
+    factor_precision: Literal["double", "single"] = "single"
 
     @model_validator(mode="after")
     def _mixed_needs_p2(self):
