@@ -338,7 +338,7 @@ def test_cache_hit_is_used_and_atomic(biv, cache_root, monkeypatch):
     # the run that generated the mesh got it as read back from the cache: the same numbering as every later run
     # (so the same round-off: a first run and a resumed one continue alike)
     assert np.array_equal(again.mesh.geometry.x, biv.mesh.geometry.x)
-    assert np.array_equal(again.mesh.geometry.dofmap, biv.mesh.geometry.dofmap)
+    assert np.array_equal(again.mesh.geometry.dofmaps[0], biv.mesh.geometry.dofmaps[0])
     with pytest.raises(AssertionError, match="cached"):  # other parameters: a different hash, a cache miss
         geo.biv_ellipsoid(geo.BiVParameters(rv_wall=4.5), resolution="coarse", cache_dir=cache_root)
 
