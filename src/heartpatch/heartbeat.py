@@ -272,6 +272,12 @@ class CoupledHeartbeat:
         state["step_cuts"], state["landings"] = int(r.step_cuts), int(r.landings)
         save_checkpoint(path, fields, state, self.mech.geometry.mesh.comm)
 
+    def _restart_point(self) -> None:
+        """Go on with what a checkpoint holds and nothing else: no predictor history, a fresh tangent (:meth:`load`
+        and every cycle end, so that a resumed run and the run that wrote the checkpoint take the same steps)."""
+        self._previous = self._before_previous = None
+        self.solver.invalidate_jacobian()
+
     def load(self, path, resume: bool = False) -> dict:
         """Continue from a checkpoint written by :meth:`save`; returns its state dict.
 
@@ -304,8 +310,7 @@ class CoupledHeartbeat:
         self.t = 0.0
         self.first_step = bool(state.get("first_step", False))
         self.at_rest = False
-        self._previous = self._before_previous = None
-        self.solver.invalidate_jacobian()
+        self._restart_point()
         if resume:
             r = self.result = HeartbeatResult()
             r.t = [float(v) for v in state["trace_t"]]
@@ -599,11 +604,9 @@ class CoupledHeartbeat:
                 self.result.acceleration = self.correct_circulation(history=history, move_ventricles=True)
             if not (from_rest and k == 0):
                 history.append((self._cycle_start_state, self._cycle_end_state))
-            # a cycle end is a restart point: the next cycle begins with what a checkpoint holds and nothing else
-            # (no predictor history, a fresh tangent), so a run resumed from it continues as this one does. With
-            # single-precision factors a stale tangent carried on decided step cuts otherwise (16 vs 17 steps)
-            self._previous = self._before_previous = None
-            self.solver.invalidate_jacobian()
+            # a cycle end is a restart point, so a run resumed from its checkpoint continues as this one does (with
+            # single-precision factors a stale tangent carried on decided step cuts otherwise: 16 vs 17 steps)
+            self._restart_point()
             if on_cycle is not None:
                 on_cycle(k)  # e.g. a checkpoint: taken after the correction, so a resumed run continues alike
             if periodic:

@@ -1,10 +1,9 @@
 """Newton solver for the solid with cavity pressures as Lagrange multipliers (bordered system).
 
-Unknowns: the displacement ``u`` and the pressures ``p_c`` of the *volume-controlled* cavities (the other
-cavities have a given pressure). With the residual of :mod:`heartpatch.mechanics`
-``R(u, p) = R_int(u) + sum_c p_c G_c(u)`` and the volume constraint ``g_c(u, p) = V_c(u) - W_c(p) = 0``, where
-``W_c`` is a fixed target volume (volume control) or the 0D model's ventricular volume as a function of the
-pressures (3D-0D coupling, SPEC 7), Newton's linear system is bordered:
+Unknowns: the displacement ``u`` and the pressures ``p_c`` of the *volume-controlled* cavities (the other cavities have
+a given pressure). With the residual of :mod:`heartpatch.mechanics` ``R(u, p) = R_int(u) + sum_c p_c G_c(u)`` and the
+volume constraint ``g_c(u, p) = V_c(u) - W_c(p) = 0``, where ``W_c`` is a fixed target volume (volume control) or the 0D
+model's ventricular volume as a function of the pressures (3D-0D coupling, SPEC 7), Newton's linear system is bordered:
 
 .. math::
 
@@ -436,8 +435,9 @@ class BorderedNewton:
         """Norm of the load vector of 1 kPa on every endocardium at u = 0: the residual's natural scale (at the first
         solve's state, a follower load's, it gave a resumed run another tolerance than the run that wrote it)."""
         if self._scale is None:
-            total, w = 0.0, self.mech.unknown
-            now, w.x.array[:] = w.x.array.copy(), 0.0
+            w = self.mech.unknown
+            now, total = w.x.array.copy(), 0.0
+            w.x.array[:] = 0.0  # the reference configuration
             work = fem_petsc.create_vector(self.mech.space)
             for c in self.mech.cavities:
                 self._assemble_vector(work, self.mech.G[c])
